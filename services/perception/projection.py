@@ -1,0 +1,224 @@
+"""Forward projection (numpy reference): which points does a depth image or a LiDAR sweep see through?
+
+A point p (a cell centre) with footprint radius rho is projected into the
+sensor: a camera gives (u, v, z), a LiDAR (elevation, azimuth, range). Its
+footprint is the rectangle of pixels (beams) that a sphere of radius rho about
+p covers. p is seen through ("free") when the footprint lies inside the image
+(within the LiDAR's elevations), spans at most `max_px` pixels (beams) per axis,
+and every pixel (beam) in it reports a valid surface more than `margin` beyond
+p: z-depth > z + margin for cameras, range > |p| + margin for LiDARs. This
+stands in for a ray through the cell (paper: forward projection instead of
+ray tracing). Invalid pixels carry 0 and so block. The Warp kernels
+(services/perception/kernels.py) compute the same footprints and tests.
+
+Footprints. Camera: columns ceil(u - ru) .. floor(u + ru) with ru = rho fx / z
+(rows alike), widened to hold round(u) when rho projects below a pixel.
+LiDAR: the cone of half angle a = asin(rho / r) about p's direction covers
+elevation indices ceil((el - a - el_0) / d_el) .. floor((el + a - el_0) / d_el)
+(clipped to the beams there are; none: not seen) and azimuths within
+asin(sin a / cos el) of p's (all of them when the cone holds a pole).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from services.perception.sensor_frames import LidarLayout
+
+_FLOAT = np.float32
+
+
+def inverse_transform(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R (3, 3), t (3,)) with x_sensor = R x_world + t, for the pose T = world_T_sensor."""
+    R = T[:3, :3].T
+    return R, -R @ T[:3, 3]
+
+
+class WindowMin:
+    """Minimum of an image over axis-aligned rectangles, by a 2-D sparse table.
+
+    Level (a, b) holds min over rows [r, r + 2^a) and columns [c, c + 2^b); a
+    query takes four overlapping power-of-two blocks. Rectangles may be up to
+    `max_size` on a side and must lie inside the image.
+    """
+
+    def __init__(self, image: np.ndarray, max_size: int) -> None:
+        h, w = image.shape
+        self.levels = max(0, math.floor(math.log2(max(1, max_size))))
+        tables = [[np.empty(0)] * (self.levels + 1) for _ in range(self.levels + 1)]
+        base = np.asarray(image, dtype=_FLOAT)
+        for a in range(self.levels + 1):
+            if a == 0:
+                row = base
+            else:
+                prev, step = tables[a - 1][0], 1 << (a - 1)
+                row = prev.copy()
+                if step < h:  # rows past h - 2^a are never queried at this level
+                    row[: h - step] = np.minimum(prev[: h - step], prev[step:])
+            tables[a][0] = row
+            for b in range(1, self.levels + 1):
+                prev, step = tables[a][b - 1], 1 << (b - 1)
+                block = prev.copy()
+                if step < w:
+                    block[:, : w - step] = np.minimum(prev[:, : w - step], prev[:, step:])
+                tables[a][b] = block
+        self._stack = np.stack([t for row in tables for t in row])
+
+    def query(self, r0: np.ndarray, r1: np.ndarray, c0: np.ndarray, c1: np.ndarray) -> np.ndarray:
+        """(P,) min over rows r0..r1 and columns c0..c1 (inclusive int arrays, (P,) each)."""
+        la = np.floor(np.log2(r1 - r0 + 1)).astype(np.intp)
+        lb = np.floor(np.log2(c1 - c0 + 1)).astype(np.intp)
+        level = la * (self.levels + 1) + lb
+        ra, cb = r1 - (1 << la) + 1, c1 - (1 << lb) + 1
+        s = self._stack
+        return np.minimum(
+            np.minimum(s[level, r0, c0], s[level, ra, c0]), np.minimum(s[level, r0, cb], s[level, ra, cb])
+        )
+
+
+def _span(centre: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inclusive integer span ceil(c - h) .. floor(c + h), widened to hold round(c)."""
+    nearest = np.floor(centre + _FLOAT(0.5))
+    lo = np.minimum(np.ceil(centre - half), nearest)
+    hi = np.maximum(np.floor(centre + half), nearest)
+    return lo, hi
+
+
+def camera_free(
+    points_world: np.ndarray,
+    clearing_depth: np.ndarray,
+    K: np.ndarray,
+    world_T_camera: np.ndarray,
+    *,
+    margin_m: float,
+    radius_m: float,
+    max_px: int,
+) -> np.ndarray:
+    """(P,) bool: the camera sees through each point (see the module docstring).
+
+    Args:
+        points_world: (P, 3) m.
+        clearing_depth: (H, W) float32 z-depth, 0 where invalid.
+        K: (3, 3) intrinsics. world_T_camera: (4, 4) optical frame in world.
+        margin_m: epsilon_c. radius_m: footprint radius rho. max_px: footprint cap per axis.
+    """
+    R, t = inverse_transform(world_T_camera)
+    p = np.asarray(points_world, dtype=_FLOAT) @ R.T.astype(_FLOAT) + t.astype(_FLOAT)
+    return _camera_free_sensor(p, clearing_depth, K, margin_m, radius_m, max_px)
+
+
+def _camera_free_sensor(
+    p: np.ndarray, clearing_depth: np.ndarray, K: np.ndarray, margin_m: float, radius_m: float, max_px: int
+) -> np.ndarray:
+    h, w = clearing_depth.shape
+    fx, fy, cx, cy = (_FLOAT(v) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    out = np.zeros(len(p), dtype=bool)
+    z = p[:, 2]
+    front = np.nonzero(z > _FLOAT(1e-6))[0]
+    z = z[front]
+    u = fx * p[front, 0] / z + cx
+    v = fy * p[front, 1] / z + cy
+    c0, c1 = _span(u, _FLOAT(radius_m) * fx / z)
+    r0, r1 = _span(v, _FLOAT(radius_m) * fy / z)
+    ok = (c0 >= 0) & (c1 <= w - 1) & (r0 >= 0) & (r1 <= h - 1)
+    ok &= (c1 - c0 < max_px) & (r1 - r0 < max_px)
+    idx = np.nonzero(ok)[0]
+    table = WindowMin(clearing_depth, max_px)
+    lowest = table.query(*(a[idx].astype(np.intp) for a in (r0, r1, c0, c1)))
+    out[front[idx]] = lowest > z[idx] + _FLOAT(margin_m)
+    return out
+
+
+def lidar_angles(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(range, elevation, azimuth in [0, 2 pi)) of sensor-frame points (P, 3)."""
+    rng = np.sqrt(np.sum(p * p, axis=1))
+    el = np.arcsin(np.clip(p[:, 2] / np.maximum(rng, _FLOAT(1e-12)), -1.0, 1.0))
+    az = np.mod(np.arctan2(p[:, 1], p[:, 0]), _FLOAT(2.0 * math.pi))
+    return rng, el, az
+
+
+def lidar_windows(
+    el: np.ndarray, az: np.ndarray, half_angle: np.ndarray, layout: LidarLayout
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Beam index spans (i0, i1, k0, k1), inclusive, of cones about (el, az) (P,) of half angle (P,).
+
+    i is clipped to the layout (i0 > i1: no beam); k is not wrapped (k0 may be
+    < 0, k1 >= n_azimuth) and spans all azimuths (0 .. n - 1) when the cone
+    holds a pole or is wider than the sweep; k0 > k1: the cone falls between two azimuths.
+    """
+    d_el, d_az = _FLOAT(layout.elevation_step_rad), _FLOAT(layout.azimuth_step_rad)
+    el0 = _FLOAT(layout.min_elevation_rad)
+    i0 = np.maximum(np.ceil((el - half_angle - el0) / d_el), 0)
+    i1 = np.minimum(np.floor((el + half_angle - el0) / d_el), layout.n_elevation - 1)
+    polar = np.abs(el) + half_angle >= _FLOAT(0.5 * math.pi)
+    ratio = np.sin(half_angle) / np.maximum(np.cos(el), _FLOAT(1e-6))
+    w = np.arcsin(np.clip(ratio, 0.0, 1.0))
+    k0 = np.ceil((az - w) / d_az)
+    k1 = np.floor((az + w) / d_az)
+    full = polar | (k1 - k0 + 1 >= layout.n_azimuth)
+    k0 = np.where(full, 0, k0)
+    k1 = np.where(full, layout.n_azimuth - 1, k1)
+    return i0, i1, k0, k1
+
+
+def lidar_free(
+    points_world: np.ndarray,
+    clearing_ranges: np.ndarray,
+    layout: LidarLayout,
+    world_T_sensor: np.ndarray,
+    *,
+    margin_m: float,
+    radius_m: float,
+    max_px: int,
+) -> np.ndarray:
+    """(P,) bool: the LiDAR sees through each point (see the module docstring).
+
+    Args:
+        points_world: (P, 3) m.
+        clearing_ranges: (n_elevation, n_azimuth) float32 range, 0 where invalid.
+        layout: the beam grid. world_T_sensor: (4, 4) sensor frame in world.
+        margin_m: epsilon_c. radius_m: footprint radius rho. max_px: footprint cap per axis (beams).
+    """
+    R, t = inverse_transform(world_T_sensor)
+    p = np.asarray(points_world, dtype=_FLOAT) @ R.T.astype(_FLOAT) + t.astype(_FLOAT)
+    out = np.zeros(len(p), dtype=bool)
+    rng, el, az = lidar_angles(p)
+    outside = np.nonzero(rng > _FLOAT(radius_m))[0]
+    rng, el, az = rng[outside], el[outside], az[outside]
+    half = np.arcsin(_FLOAT(radius_m) / rng)
+    i0, i1, k0, k1 = lidar_windows(el, az, half, layout)
+    n_az = layout.n_azimuth
+    cap = min(max_px, n_az)
+    ok = (i0 <= i1) & (k0 <= k1) & (i1 - i0 < max_px) & (k1 - k0 < cap)
+    idx = np.nonzero(ok)[0]
+    k_start = np.mod(k0[idx], n_az)
+    extended = np.concatenate([clearing_ranges, clearing_ranges[:, :cap]], axis=1)
+    table = WindowMin(extended, max_px)
+    lowest = table.query(
+        i0[idx].astype(np.intp),
+        i1[idx].astype(np.intp),
+        k_start.astype(np.intp),
+        (k_start + (k1[idx] - k0[idx])).astype(np.intp),
+    )
+    out[outside[idx]] = lowest > rng[idx] + _FLOAT(margin_m)
+    return out
+
+
+def back_project(
+    depth: np.ndarray, K: np.ndarray, world_T_camera: np.ndarray, mask: np.ndarray
+) -> np.ndarray:
+    """(M, 3) world points of the pixels where mask (H, W) is set, in row-major order."""
+    v, u = np.nonzero(mask)
+    z = depth[v, u].astype(float)
+    cam = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=-1)
+    return cam @ world_T_camera[:3, :3].T + world_T_camera[:3, 3]
+
+
+def lidar_points(
+    ranges: np.ndarray, layout: LidarLayout, world_T_sensor: np.ndarray, mask: np.ndarray
+) -> np.ndarray:
+    """(M, 3) world points of the beams where mask (n_elevation, n_azimuth) is set, in row-major order."""
+    local = layout.directions[mask] * ranges[mask].astype(float)[:, None]
+    return local @ world_T_sensor[:3, :3].T + world_T_sensor[:3, 3]
