@@ -6,12 +6,14 @@ import numpy as np
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
 
+from services.sim.grasp_event import GraspEvent
 from services.sim.sensors import DepthFrame, LidarScan
 from vlpsa import fr3
+from vlpsa.kinematics import HAND_FRAME
 from vlpsa.runtime.codec import stamp_from_s
 from vlpsa.runtime.domain_codec import pose_to_msg_from_matrix
 from vlpsa.types import Collision
-from vlpsa.v1 import episode_pb2, robot_pb2, sensors_pb2
+from vlpsa.v1 import episode_pb2, filter_pb2, robot_pb2, sensors_pb2
 
 
 def joint_state(time_s: float, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> robot_pb2.JointState:
@@ -86,6 +88,21 @@ def transforms(time_s: float, poses: dict[str, tuple[np.ndarray, np.ndarray]]) -
         tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in pos)
         w, x, y, z = (float(v) for v in quat_wxyz)
         tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = x, y, z, w
+    return msg
+
+
+def grasp_event(ev: GraspEvent) -> filter_pb2.GraspEvent:
+    """A grasp (samples in the `fr3_hand` frame, row-major (M, 3)) or a release (no samples)."""
+    msg = filter_pb2.GraspEvent(grasped=ev.grasped, object_name=ev.object_name)
+    msg.header.stamp.CopyFrom(stamp_from_s(ev.time_s))
+    msg.header.frame_id = "world"
+    if ev.grasped:
+        samples = msg.samples
+        samples.header.stamp.CopyFrom(stamp_from_s(ev.time_s))
+        samples.header.frame_id = HAND_FRAME
+        samples.body = fr3.HAND_BODY
+        samples.points.extend(np.asarray(ev.points_in_hand_m, dtype=float).ravel().tolist())
+        samples.cover_radius_m = ev.cover_radius_m
     return msg
 
 

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
+from vlpsa.errors import ConfigError
 from vlpsa.validation import require_positive
 
 GL_BACKENDS = ("egl", "osmesa", "glfw")
@@ -65,7 +67,15 @@ class SimConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class SimNodeConfig:
-    """The sim service: the core plus what it publishes and how often (sim-time rates)."""
+    """The sim service: the core plus what it publishes and how often (sim-time rates).
+
+    Grasp events (services.sim.grasp_event): on grasp, the held object's
+    bounding box inflated by `grasp_inflation_m` (d, m) is covered with radius
+    `grasp_cover_epsilon_m` (epsilon_O, m), which must not exceed the filter's
+    sample epsilon (`filter.core.barrier.samples.epsilon_m`) for Proposition 1.
+    The release event waits until the grasp flag has been off for
+    `grasp_release_delay_s` (contact chatter makes it flicker).
+    """
 
     core: SimConfig = field(default_factory=SimConfig)
     gripper_rate_hz: float = 100.0
@@ -75,6 +85,9 @@ class SimNodeConfig:
     lidar_rate_hz: float = 10.0
     clearance_rate_hz: float = 50.0
     rest_speed_rad_s: float = 1e-3
+    grasp_inflation_m: float = 0.01
+    grasp_cover_epsilon_m: float = 0.02
+    grasp_release_delay_s: float = 0.05
 
     def __post_init__(self) -> None:
         require_positive(
@@ -86,4 +99,9 @@ class SimNodeConfig:
             "lidar_rate_hz",
             "clearance_rate_hz",
             "rest_speed_rad_s",
+            "grasp_cover_epsilon_m",
+            "grasp_release_delay_s",
         )
+        d = self.grasp_inflation_m
+        if not (isinstance(d, int | float) and math.isfinite(d) and d >= 0.0):
+            raise ConfigError(f"grasp_inflation_m: must be a finite number >= 0, got {d!r}")

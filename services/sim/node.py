@@ -8,6 +8,7 @@ import time
 import numpy as np
 
 from services.sim import codec
+from services.sim.grasp_event import GraspWatcher
 from services.sim.simulation import Simulation, StepResult
 from vlpsa.errors import LockstepError
 from vlpsa.runtime import topics
@@ -50,6 +51,12 @@ class SimService:
         self.fault: str | None = None
         self._was_braking = True
         self._episode_running = False
+        self.grasp_watcher = GraspWatcher(
+            self.sim.scene.object.name,
+            inflation_m=self.cfg.grasp_inflation_m,
+            cover_epsilon_m=self.cfg.grasp_cover_epsilon_m,
+            release_delay_s=self.cfg.grasp_release_delay_s,
+        )
 
     # --------------------------------------------------------------- inputs
     def _on_command(self, msg: robot_pb2.JointVelocityCommand) -> None:
@@ -98,6 +105,9 @@ class SimService:
     def _publish_outputs(self, step: int) -> None:
         sim, cfg, node, t = self.sim, self.cfg, self.node, self.sim.time_s
         node.now_s = t
+        grasp_event = self.grasp_watcher.update(sim.model, sim.data, sim.is_grasped)
+        if grasp_event is not None:  # before the joint state: the filter has the samples on this tick
+            node.publish(topics.GRASP_EVENT, codec.grasp_event(grasp_event))
         node.publish(topics.JOINT_STATE, codec.joint_state(t, sim.q, sim.qd, sim.tau))
         if self._due(step, cfg.gripper_rate_hz):
             node.publish(topics.GRIPPER_STATE, codec.gripper_state(t, sim.gripper_width_m, sim.is_grasped))
@@ -166,6 +176,7 @@ class SimService:
         else:
             self._wait_for_services(required, self.stack.clock.startup_timeout_s)
         task = sim.reset(self.cfg.core.seed)
+        self.grasp_watcher.reset()
         node.publish(topics.TASK, task_to_msg(task, sim.time_s))
         node.publish(topics.EPISODE_EVENT, codec.event(sim.time_s, Event.KIND_START, self.cfg.core.scene))
         self._episode_running = True
