@@ -1,7 +1,10 @@
-"""Prints the wall time of one SafetyFilter.step (CLF QP + kinematics) per QP backend.
+"""Prints the wall time of one SafetyFilter.step per QP backend, without and with the field barrier.
 
-Closed loop at 1 kHz on the kinematic model q += qd dt, tracking a 20 cm line
-over 1.6 s. Usage: python benchmarks/filter_step.py [--ticks N]
+Without: closed loop at 1 kHz on the kinematic model q += qd dt, tracking a
+20 cm line over 1.6 s (CLF QP + kinematics). With (`--barrier`): the
+cluttered scene and near-obstacle motions of `vlpsa bench filter` (about
+1400 samples x 2 levels, pruned QP); that command gives the full table.
+Usage: python benchmarks/filter_step.py [--ticks N] [--barrier]
 """
 
 from __future__ import annotations
@@ -47,15 +50,36 @@ def run(backend: str, ticks: int) -> tuple[float, float, float]:
     return float(ms.mean()), float(np.percentile(ms, 99)), err
 
 
+def run_barrier(ticks: int) -> None:
+    """Times SafetyFilter.step with the field barrier on the bench scene, per backend."""
+    from services.filter.config import BarrierConfig
+    from vlpsa.bench_filter_scene import closed_loop, filter_config, make_case, solve_scene
+
+    kin = FR3Kinematics()
+    case = make_case("1400", 0.02, kin, solve_scene(0.01, 0.02), configs=4)
+    for backend in ("piqp", "daqp"):
+        config = filter_config(BarrierConfig(enabled=True), backend, 64)
+        out = closed_loop(case, config, kin, max(1, ticks // 4))
+        tick, update = out["tick"], out["barrier_update"]
+        print(
+            f"filter step + field barrier [{backend}, {case.samples.count} samples x 2 levels]: median "
+            f"{tick['median_ms']:.3f} ms, p99 {tick['p99_ms']:.3f} ms (barrier update median "
+            f"{update['median_ms']:.3f} ms, OK {out['ok_fraction']:.2f})"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ticks", type=int, default=2000)
+    parser.add_argument("--barrier", action="store_true", help="also time the field-barrier path")
     args = parser.parse_args()
     for backend in ("piqp", "daqp"):
         mean, p99, err = run(backend, args.ticks)
         print(
             f"filter step [{backend}]: mean {mean:.3f} ms, p99 {p99:.3f} ms; final error {err * 1e3:.2f} mm"
         )
+    if args.barrier:
+        run_barrier(args.ticks)
 
 
 if __name__ == "__main__":

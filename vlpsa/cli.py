@@ -175,11 +175,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("info", help="channels, schemas and message counts of an MCAP recording")
     p.add_argument("path")
     p.set_defaults(func=cmd_info)
-    from vlpsa import bench_poisson
+    from vlpsa import bench_filter, bench_poisson
 
     p = sub.add_parser("bench", help="benchmarks")
     bench = p.add_subparsers(dest="bench", required=True)
     bench_poisson.add_parser(bench)
+    bench_filter.add_parser(bench)
     return parser
 
 

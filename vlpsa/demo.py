@@ -14,7 +14,7 @@ from vlpsa.runtime import codec, topics
 from vlpsa.runtime.bus import Delivery
 from vlpsa.runtime.config import to_dict
 from vlpsa.stack import StackConfig
-from vlpsa.v1 import episode_pb2
+from vlpsa.v1 import episode_pb2, filter_pb2
 
 log = logging.getLogger(__name__)
 
@@ -30,10 +30,26 @@ def new_run_dir(runs_dir: Path, seed: int, filtered: bool) -> Path:
     return path
 
 
+def filter_stats(diag: filter_pb2.FilterDiagnostics | None) -> dict[str, Any]:
+    """The filter's run-long figures from its latest diagnostics (every new min h is published)."""
+    if diag is None:
+        return {"min_h": None, "filter_ticks": 0, "barrier_ticks": 0}
+    min_h = diag.min_h_since_start if diag.barrier_ticks else None
+    return {"min_h": min_h, "filter_ticks": diag.ticks, "barrier_ticks": diag.barrier_ticks}
+
+
 def summary_dict(
-    summary: episode_pb2.EpisodeSummary, stack: StackConfig, wall_time_s: float, filtered: bool
+    summary: episode_pb2.EpisodeSummary,
+    stack: StackConfig,
+    wall_time_s: float,
+    filtered: bool,
+    diagnostics: filter_pb2.FilterDiagnostics | None = None,
 ) -> dict[str, Any]:
-    """summary.json: deterministic fields first, wall-clock ones prefixed `wall`."""
+    """summary.json: deterministic fields first, wall-clock ones prefixed `wall`.
+
+    `min_h` is the least composed h over every surface sample on every tick whose
+    barrier rows were built (`barrier_ticks` of `filter_ticks`); None without the barrier.
+    """
     config = to_dict(stack)
     config["recorder"]["output_dir"] = "<this run's folder>"
     sim_time = summary.sim_time_s
@@ -47,6 +63,7 @@ def summary_dict(
         "sim_time_s": round(sim_time, 6),
         "filter_rate_hz": summary.commands_applied / sim_time if sim_time > 0 else 0.0,
         "filter": "on" if filtered else "off (--no-filter)",
+        **filter_stats(diagnostics),
         "end_reason": summary.end_reason,
         "scene": summary.scene,
         "seed": summary.seed,
@@ -72,6 +89,8 @@ def human_summary(run_dir: Path, s: dict[str, Any]) -> str:
         )
         + (f"\n    ... {len(s['collisions']) - 5} more" if len(s["collisions"]) > 5 else ""),
         f"  min clearance: {s['min_clearance_m']} m; filter rate {s['filter_rate_hz']:.0f} Hz (sim time)",
+        f"  min h over every sample and tick: {s['min_h']} ({s['barrier_ticks']} of {s['filter_ticks']}"
+        " ticks with barrier rows)",
         f"  recorded: {run_dir / 'episode.mcap'}, {run_dir / 'episode.rrd'}, {run_dir / 'summary.json'}",
     ]
     return "\n".join(lines)
@@ -96,6 +115,15 @@ def run_demo(
         assert launcher.hub is not None
         launcher.hub.subscribe(topics.EPISODE_SUMMARY.key(stack.robot), inbox.put)
         launcher.hub.subscribe(topics.EPISODE_EVENT.key(stack.robot), inbox.put)
+        launcher.hub.subscribe(topics.FILTER_DIAGNOSTICS.key(stack.robot), inbox.put)
+        latest_diag: filter_pb2.FilterDiagnostics | None = None
+
+        def take_diag(d: Delivery) -> None:
+            nonlocal latest_diag
+            diag = codec.decode(topics.FILTER_DIAGNOSTICS, d.payload, d.encoding)
+            if latest_diag is None or diag.ticks >= latest_diag.ticks:
+                latest_diag = diag
+
         started: float | None = None
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
@@ -107,6 +135,9 @@ def run_demo(
                 d = inbox.get(timeout=0.2)
             except queue.Empty:
                 continue
+            if d.key == topics.FILTER_DIAGNOSTICS.key(stack.robot):
+                take_diag(d)
+                continue
             if d.key == topics.EPISODE_EVENT.key(stack.robot):
                 ev = codec.decode(topics.EPISODE_EVENT, d.payload, d.encoding)
                 if ev.kind == episode_pb2.EpisodeEvent.KIND_START:
@@ -114,7 +145,15 @@ def run_demo(
                 continue
             summary = codec.decode(topics.EPISODE_SUMMARY, d.payload, d.encoding)
             wall = time.monotonic() - (started or deadline - timeout_s)
-            result = summary_dict(summary, stack, wall, filtered)
+            drain_until = time.monotonic() + 0.3  # diagnostics of the last ticks still in flight
+            while time.monotonic() < drain_until:
+                try:
+                    late = inbox.get(timeout=0.05)
+                except queue.Empty:
+                    continue
+                if late.key == topics.FILTER_DIAGNOSTICS.key(stack.robot):
+                    take_diag(late)
+            result = summary_dict(summary, stack, wall, filtered, latest_diag)
             code = 0
             break
         else:

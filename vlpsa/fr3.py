@@ -30,6 +30,20 @@ QD_MAX = np.array([2.62, 2.62, 2.62, 2.62, 5.26, 4.18, 5.26])
 QDD_MAX = np.array([10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0])
 # Joint jerk limits (rad/s^3), datasheet.
 QDDD_MAX = np.array([5000.0] * 7)
+# Position-dependent joint velocity limits, datasheet ("Limits for Franka Research 3"), as
+# libfranka's FR3 rate limiter (`computeUpperLimitsJointVelocity` /
+# `computeLowerLimitsJointVelocity` in rate_limiting.h) evaluates them, per joint i:
+#   qd_max_i(q) = min(QD_MAX_i, max(0, -offset_i + sqrt(max(0, 2 decel_i (q_upper_i - q_i)))))
+#   qd_min_i(q) = max(-QD_MAX_i, min(0, offset_i - sqrt(max(0, 2 decel_i (q_i - q_lower_i)))))
+# libfranka writes 2 decel as one factor (12.0, 5.17, 7.00, 8.00, 34.0, 11.0, 34.0). The curve's
+# q_lower / q_upper sit a few mrad outside Q_MIN / Q_MAX, the position limits it was tuned for.
+QD_POS_DECEL = np.array([6.0, 2.585, 3.5, 4.0, 17.0, 5.5, 17.0])  # rad/s^2
+QD_POS_OFFSET = np.array([0.30, 0.20, 0.20, 0.30, 0.35, 0.35, 0.35])  # rad/s
+QD_POS_Q_LOWER = np.array([-2.7501, -1.7918, -2.9065, -3.0481, -2.8101, 0.54092, -3.0196])  # rad
+QD_POS_Q_UPPER = np.array([2.7501, 1.7918, 2.9065, -0.1458, 2.8101, 4.5205, 3.0196])  # rad
+# libfranka's kLimitEps: the margin (rad/s here) its limit checks keep; the filter takes it off
+# the position-dependent bounds.
+LIMIT_EPS = 1e-3
 # Gripper opening range (m).
 GRIPPER_MAX_WIDTH_M = 0.08
 GRIPPER_MAX_SPEED_M_S = 0.1

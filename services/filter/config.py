@@ -63,23 +63,33 @@ class TrackingConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class JointLimitsConfig:
-    """Joint position limit block.
+    """Joint position limit and position-dependent velocity limit blocks (datasheet values, vlpsa.fr3).
 
     Attributes:
         position_margin_rad: distance kept from fr3.Q_MIN / fr3.Q_MAX.
         braking_fraction: share of fr3.QDD_MAX assumed available to stop before
             the margin (the speed towards a limit is capped at
             sqrt(2 * braking_fraction * QDD_MAX * distance)); 0 disables the cap.
+        position_velocity_tolerance_rad_s: margin taken off both bounds of the
+            FR3 position-dependent velocity limit (fr3.QD_POS_*); libfranka's kLimitEps.
     """
 
     position_margin_rad: float = 0.05
     braking_fraction: float = 0.5
+    position_velocity_tolerance_rad_s: float = 1.0e-3
 
     def __post_init__(self) -> None:
         margin = self.position_margin_rad
         _require(math.isfinite(margin) and margin >= 0.0, "limits.position_margin_rad", margin, ">= 0")
         frac = self.braking_fraction
         _require(0.0 <= frac <= 1.0, "limits.braking_fraction", frac, "in [0, 1]")
+        tol = self.position_velocity_tolerance_rad_s
+        _require(
+            math.isfinite(tol) and 0.0 <= tol < 0.1,
+            "limits.position_velocity_tolerance_rad_s",
+            tol,
+            "in [0, 0.1)",
+        )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -89,10 +99,13 @@ class QPConfig:
     Attributes:
         backend: a name in `services.filter.qp.registry.known_backends()` ("piqp", "daqp").
         constraint_tol: a solution violating any row by more than this is rejected (brake).
+        active_tol: a CLF, limit or barrier row with h - G z <= this at the
+            solution counts as active (diagnostics only).
     """
 
     backend: str = "piqp"
     constraint_tol: float = 1.0e-6
+    active_tol: float = 1.0e-6
 
     def __post_init__(self) -> None:
         from services.filter.qp.registry import known_backends
@@ -100,6 +113,7 @@ class QPConfig:
         known = known_backends()
         _require(self.backend in known, "qp.backend", self.backend, f"one of {', '.join(known)}")
         _positive("qp.constraint_tol", self.constraint_tol)
+        _positive("qp.active_tol", self.active_tol)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -107,31 +121,26 @@ class SurfaceSamplesConfig:
     """The epsilon-cover of the FR3 collision surface (paper: sampling resolution epsilon).
 
     Attributes:
-        epsilon_m: cover radius (m): every dense surface point lies within this
-            distance of a sample; the occupancy map is buffered by the same value.
-        dense_per_m2: density (points per m^2) of the area-weighted random dense
-            sampling that farthest-point sampling reduces; its gap (mean spacing
-            ~ 1 / sqrt(density)) bounds how far the measured cover radius can be
-            from the true one on the continuous surface.
-        min_dense_per_link: floor on the dense point count of a small link (fingers).
-        seed: seed of the dense sampling (the samples are deterministic given it).
+        epsilon_m: cover radius (m): every point of the collision surface lies
+            within this distance of a sample (a proven bound, see
+            services.filter.surface_cover); the occupancy map is buffered by the same value.
+        dense_radius_m: cover radius of the deterministic dense point set that
+            farthest-point sampling reduces to epsilon - dense_radius_m; smaller
+            costs more build time (dense points ~ 1 / dense_radius^2) and saves
+            samples (~ 1 / (epsilon - dense_radius)^2).
         cache_dir: where the .npz cache lives; ~/.cache/vlpsa/samples when None.
     """
 
     epsilon_m: float = 0.02
-    dense_per_m2: float = 400_000.0
-    min_dense_per_link: int = 2_000
-    seed: int = 0
+    dense_radius_m: float = 0.001
     cache_dir: Path | str | None = None
 
     def __post_init__(self) -> None:
         eps = self.epsilon_m
         _require(math.isfinite(eps) and 0.0 < eps <= 0.5, "samples.epsilon_m", eps, "in (0, 0.5] m")
-        density = self.dense_per_m2
-        _require(math.isfinite(density) and density > 0.0, "samples.dense_per_m2", density, "finite and > 0")
-        floor = self.min_dense_per_link
-        _require(floor >= 1, "samples.min_dense_per_link", floor, ">= 1")
-        _require(self.seed >= 0, "samples.seed", self.seed, ">= 0")
+        dense = self.dense_radius_m
+        what = f"in [1e-4, epsilon_m / 2 = {eps / 2}] m"
+        _require(math.isfinite(dense) and 1e-4 <= dense <= eps / 2, "samples.dense_radius_m", dense, what)
 
     def resolved_cache_dir(self) -> Path:
         """The cache directory, with the default filled in and ~ expanded."""
@@ -155,15 +164,28 @@ class BarrierConfig:
         samples: the epsilon-cover of the robot surface the rows are imposed at.
         prune_rows: k most critical barrier rows of the first pruned solve
             (services.filter.pruning); None solves with every row.
+        stale_margin_per_s: how fast the field's h is discounted as it ages
+            (field units per s, m^2/s for the Poisson field): every row uses
+            h - stale_margin_per_s * field_age_s. An obstacle that closes in on
+            a point by v * age lowers h there by about |grad h| v age, with
+            |grad h| the field's slope at obstacles: 0.15 m median in the
+            cluttered scene of `vlpsa bench filter`, 0.25 m the mean boundary
+            slope PoissonConfig.dh0 aims at. Default 0.0625 m^2/s = 0.25 m x
+            0.25 m/s (the fastest unmodelled approach assumed, a slow reach):
+            at 0.1 s of age the margin is 6.25e-3 m^2, 2.5 cm of clearance at
+            that slope. 0 disables it.
     """
 
     enabled: bool = False
     alpha_per_s: float = 5.0
     samples: SurfaceSamplesConfig = field(default_factory=SurfaceSamplesConfig)
     prune_rows: int | None = 64
+    stale_margin_per_s: float = 0.0625
 
     def __post_init__(self) -> None:
         _positive("barrier.alpha_per_s", self.alpha_per_s)
+        rate = self.stale_margin_per_s
+        _require(math.isfinite(rate) and rate >= 0.0, "barrier.stale_margin_per_s", rate, "finite and >= 0")
         if self.prune_rows is not None:
             _require(self.prune_rows >= 1, "barrier.prune_rows", self.prune_rows, ">= 1 or None")
 
@@ -178,8 +200,9 @@ class FilterConfig:
         qp: QP backend.
         chunk_grace_s: how long past a chunk's last waypoint it still drives the
             arm (holding that waypoint); later, the filter brakes (CHUNK_STALE).
-        field_max_age_s: oldest usable safety field; older (or none) brakes
-            (FIELD_STALE) when barriers are enabled. None disables the check.
+        field_max_age_s: oldest usable safety field (s, time_s - field stamp);
+            older (or none, or a non-finite stamp) brakes (FIELD_STALE) when
+            barriers are enabled. None disables the check.
         control_dt_s: filter period (s); the acceleration and position blocks use it.
         barriers_enabled: use barrier (CBF) blocks and require a fresh field.
         gripper_close_threshold: chunk gripper values >= this mean "closed".
@@ -190,7 +213,7 @@ class FilterConfig:
     limits: JointLimitsConfig = field(default_factory=JointLimitsConfig)
     qp: QPConfig = field(default_factory=QPConfig)
     chunk_grace_s: float = 0.5
-    field_max_age_s: float | None = 0.2
+    field_max_age_s: float | None = 0.1
     control_dt_s: float = 0.001
     barriers_enabled: bool = True
     gripper_close_threshold: float = 0.5

@@ -13,8 +13,16 @@ plain CBF condition on h = h_c. The block is a `Constraint`: SafetyFilter
 stacks its rows with the other barriers.
 
 The field levels are `GridField`s on any warp device (the filter node puts
-them on the CPU); queries go through `services.poisson.queries.query_dual`
-(numpy in, numpy out).
+them on the CPU). Per tick, one pinocchio pass gives the joint poses and the
+spatial Jacobian (`SurfaceSampleSet.joint_frames`) and one recorded kernel
+launch (`barrier_rows.BarrierRowKernel`) moves the samples, samples both
+levels and writes every row; `set_field` packs the levels for it once. The
+numpy path (`SurfaceSampleSet.motion`, `queries.sample_dual`,
+`PointBarrier.update`) is the same maths and the tests' reference.
+
+Staleness: `update(..., field_age_s)` lowers h by
+`BarrierConfig.stale_margin_per_s * field_age_s` in every row (and in the
+reported min h), so an older field asks for more clearance.
 """
 
 from __future__ import annotations
@@ -26,33 +34,46 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.filter.barrier_rows import BarrierRowKernel
 from services.filter.config import BarrierConfig
 from services.filter.constraints.base import Constraint, FilterState, Inequality
 from services.filter.constraints.point_barrier import PointBarrier
 from services.filter.surface_samples import SurfaceSampleSet
-from services.poisson.queries import GridField, query_dual
+from services.poisson.queries import GridField
 from vlpsa.kinematics import FR3Kinematics
 
 
-@dataclass(frozen=True, kw_only=True)
+@dataclass(kw_only=True)
 class BarrierUpdate:
-    """What one `update` did.
+    """What one `update` did. h values are those of the rows: composed h minus the stale margin.
+
+    A plain record: `active_rows` is filled in after the solve (`FieldBarrier.record_active_rows`).
 
     Attributes:
         n_points: N, sample points.
         n_levels: L, field levels (rows = L * N).
-        min_h: min over the points of the composed h (field units).
-        kinematics_ms: wall time of sample points + Jacobians.
-        query_ms: wall time of the field query.
+        min_h: min over the points of the composed h - stale_margin (field units).
+        min_h_per_group: the same min per sample group (`samples.group_names`:
+            links, hand, fingers, held objects).
+        stale_margin: stale_margin_per_s * field_age_s subtracted from h (field units).
+        field_age_s: the field age the margin was computed from (s, >= 0).
+        active_rows: rows of this block in the final (pruned) solve, set by the
+            filter through `FieldBarrier.record_active_rows`; None until then.
+        kinematics_ms: wall time of the joint poses + spatial Jacobian (pinocchio).
+        query_ms: wall time of the kernel: sample points, both levels, every row.
         total_ms: wall time of the whole update (incl. building the rows).
     """
 
     n_points: int
     n_levels: int
     min_h: float
+    min_h_per_group: dict[str, float]
+    stale_margin: float
+    field_age_s: float
     kinematics_ms: float
     query_ms: float
     total_ms: float
+    active_rows: int | None = None
 
 
 class FieldBarrier(Constraint):
@@ -74,7 +95,7 @@ class FieldBarrier(Constraint):
         samples: SurfaceSampleSet | None = None,
     ) -> None:
         """Args:
-        config: barrier config (alpha, sample cover).
+        config: barrier config (alpha, sample cover, stale margin).
         kinematics: FR3 kinematics in the field's (world) frame; the samples' own if None.
         samples: a prebuilt sample set (else built / loaded from `config.samples`).
         """
@@ -85,6 +106,9 @@ class FieldBarrier(Constraint):
         self._barrier = PointBarrier(alpha_per_s=config.alpha_per_s)
         self._levels: tuple[GridField, ...] = ()
         self._level_gaps: tuple[float, ...] = ()
+        self._rows_kernel: BarrierRowKernel | None = None
+        self._layout_version = -1
+        self._groups: tuple[tuple[str, ...], np.ndarray] = ((), np.zeros(0, dtype=np.int64))
         self._gripper_width_m: float | None = None
         self.last_update: BarrierUpdate | None = None
 
@@ -127,8 +151,12 @@ class FieldBarrier(Constraint):
             gaps: the message's per-level gap summaries (max Delta_i); kept for
                 diagnostics only, the rows use the per-point Delta_i of the query.
 
+        Costs one kernel launch per level (its node gradients are packed for
+        the per-tick kernel): a few ms for 50^3 + 55 x 60 x 55 nodes on a CPU.
+
         Raises:
-            ValueError: not 1 or 2 levels, or gaps of another length.
+            ValueError: not 1 or 2 levels, gaps of another length, or levels on
+                different devices (the old field is then kept).
         """
         levels = tuple(levels)
         if len(levels) not in (1, 2):
@@ -136,65 +164,81 @@ class FieldBarrier(Constraint):
         gap_tuple = tuple(float(g) for g in gaps) if gaps is not None else (0.0,) * len(levels)
         if len(gap_tuple) != len(levels):
             raise ValueError(f"FieldBarrier.set_field: {len(gap_tuple)} gaps for {len(levels)} levels")
-        self._levels, self._level_gaps = levels, gap_tuple
+        kernel = BarrierRowKernel(levels)
+        self._levels, self._level_gaps, self._rows_kernel = levels, gap_tuple, kernel
+        self._layout_version = -1
 
     def clear_field(self) -> None:
         """Forget the field and the rows (the block is inactive again)."""
-        self._levels, self._level_gaps = (), ()
+        self._levels, self._level_gaps, self._rows_kernel = (), (), None
         self._barrier.clear()
         self.last_update = None
 
-    def update(self, q: np.ndarray, gripper_width_m: float | None = None) -> BarrierUpdate | None:
+    def update(
+        self, q: np.ndarray, gripper_width_m: float | None = None, field_age_s: float = 0.0
+    ) -> BarrierUpdate | None:
         """Rebuild the rows at q (7,) rad; None (and no rows) without a field.
 
         Args:
             q: joint positions, rad.
             gripper_width_m: finger opening (m); None keeps the last one set.
+            field_age_s: age of the field (s); every row's h is lowered by
+                `config.stale_margin_per_s * field_age_s`. A negative age (clock
+                skew) counts as 0.
 
         Raises:
-            ValueError: the field query returned non-finite values (rows left as they were).
+            ValueError: q of the wrong shape, a non-finite age, or non-finite
+                field values at the samples (the rows are then left as they were).
         """
-        if not self._levels:
+        kernel = self._rows_kernel
+        if kernel is None:
             self._barrier.clear()
             self.last_update = None
             return None
+        age = float(field_age_s)
+        if not math.isfinite(age):
+            raise ValueError(f"FieldBarrier.update: field_age_s must be finite, got {field_age_s!r}")
+        age = max(age, 0.0)
+        margin = self._config.stale_margin_per_s * age
         start = time.perf_counter()
+        samples = self._samples
         if gripper_width_m is not None and gripper_width_m != self._gripper_width_m:
-            self._samples.set_gripper_width(gripper_width_m)
+            samples.set_gripper_width(gripper_width_m)
             self._gripper_width_m = float(gripper_width_m)
-        points = self._samples.points_world(q)
-        jacobians = self._samples.jacobians(q)
+        poses, spatial = samples.joint_frames(q)
+        if samples.layout_version != self._layout_version:
+            kernel.set_samples(samples.local_points, samples.point_joint)
+            self._layout_version = samples.layout_version
+            self._groups = (samples.group_names, samples.group_starts)
         kin_done = time.perf_counter()
-        coarse = self._levels[0]
-        fine = self._levels[1] if len(self._levels) > 1 else None
-        sample = query_dual(coarse, fine, points)
+        out = kernel.run(poses, spatial, self._barrier.alpha_per_s, margin)
         query_done = time.perf_counter()
-        h = sample["h"].astype(np.float64)
-        if fine is None:
-            grad = sample["grad_c"][None]
-            dh_dt = sample["dh_dt_c"][None]
-            gap = np.zeros((1, h.shape[0]))
-            h_rows = h[None]
-        else:
-            grad = np.stack([sample["grad_c"], sample["grad_f"]])
-            dh_dt = np.stack([sample["dh_dt_c"], sample["dh_dt_f"]])
-            # float32 round-off can leave a gap a hair below zero
-            gap = np.maximum(np.stack([sample["gap_c"], sample["gap_f"]]).astype(np.float64), 0.0)
-            h_rows = np.broadcast_to(h, (2, h.shape[0]))
-        self._barrier.update(h_rows, grad, dh_dt, gap, jacobians)
+        self._barrier.set_rows(out.G.copy(), out.rhs.copy(), (kernel.n_levels, kernel.n_points))
+        h = out.h
+        names, starts = self._groups
+        per_group = np.minimum.reduceat(h, starts) if h.size else np.zeros(0)
         end = time.perf_counter()
         self.last_update = BarrierUpdate(
             n_points=int(h.shape[0]),
-            n_levels=len(self._levels),
+            n_levels=kernel.n_levels,
             min_h=float(h.min()) if h.size else math.nan,
+            min_h_per_group=dict(zip(names, per_group.tolist(), strict=True)),
+            stale_margin=margin,
+            field_age_s=age,
             kinematics_ms=(kin_done - start) * 1e3,
             query_ms=(query_done - kin_done) * 1e3,
             total_ms=(end - start) * 1e3,
         )
         return self.last_update
 
+    def record_active_rows(self, count: int) -> BarrierUpdate | None:
+        """Store in `last_update.active_rows` how many of this block's rows the final solve used."""
+        if self.last_update is not None:
+            self.last_update.active_rows = int(count)
+        return self.last_update
+
     def compute_qp_inequalities(self, state: FilterState, dt_s: float) -> Inequality | None:
         """The rows of the last `update` (None without a field)."""
-        if not self._levels:
+        if self._rows_kernel is None:
             return None
         return self._barrier.compute_qp_inequalities(state, dt_s)

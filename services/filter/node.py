@@ -9,7 +9,7 @@ import numpy as np
 
 from services.filter.qp.registry import make_backend
 from services.filter.safety_filter import FilterDiagnostics, SafetyFilter
-from vlpsa.kinematics import FR3Kinematics
+from vlpsa.kinematics import HAND_FRAME, FR3Kinematics
 from vlpsa.runtime import topics
 from vlpsa.runtime.bus import Bus
 from vlpsa.runtime.codec import stamp_to_s
@@ -30,6 +30,12 @@ def _status_pb(diag: FilterDiagnostics) -> int:
 
 
 def diagnostics_pb(diag: FilterDiagnostics, rejected: int) -> filter_pb2.FilterDiagnostics:
+    """The FilterDiagnostics message of one tick; `rejected` counts the node's rejected messages.
+
+    Values not computed on the tick are sent as 0, except the min-h fields: NaN
+    there (0 would read as "touching").
+    """
+
     def num(v: float | None) -> float:
         return 0.0 if v is None or not math.isfinite(v) else float(v)
 
@@ -47,10 +53,20 @@ def diagnostics_pb(diag: FilterDiagnostics, rejected: int) -> filter_pb2.FilterD
         chunk_age_s=num(diag.chunk_age_s),
         field_age_s=num(diag.field_age_s),
         rejected_messages=rejected,
+        barrier_update_ms=num(diag.barrier_update_ms),
+        barrier_min_h=float(diag.barrier_min_h),
+        barrier_rows_used=diag.barrier_rows_used,
+        active_rows=diag.active_rows,
+        intervention_norm=num(diag.intervention_norm),
+        input_errors=diag.input_errors,
     )
     for name, arr in (("nominal_velocity", diag.qd_nominal), ("command_velocity", diag.qd_cmd)):
         getattr(msg, name).extend(np.nan_to_num(arr).tolist())
     msg.desired_position.extend(np.nan_to_num(diag.desired_position).tolist())
+    for group, min_h in diag.barrier_min_h_per_group.items():
+        msg.min_h_per_group.add(name=group, min_h=float(min_h))
+    for block, rows in diag.active_blocks.items():
+        msg.active_blocks.add(name=block, rows=rows)
     return msg
 
 
@@ -84,11 +100,14 @@ class FilterService:
         self.gripper_closed: bool | None = None
         self.gripper_width_m: float | None = None
         self.ticks = 0
+        self.barrier_ticks = 0
+        self.min_h_since_start = math.inf
         self.last_status: object = None
         self.node.subscribe(topics.ACTION_CHUNK, self._on_chunk)
         self.node.subscribe(topics.SAFETY_FIELD, self._on_field)
         if self.filter.field_barrier is not None:
             self.node.subscribe(topics.GRIPPER_STATE, self._on_gripper)
+            self.node.subscribe(topics.GRASP_EVENT, self._on_grasp)
         self.node.subscribe(topics.JOINT_STATE, self._on_state, trigger=True)
 
     def _on_chunk(self, msg: object) -> None:
@@ -105,6 +124,37 @@ class FilterService:
             barrier.set_field([grid_field_from_level(level) for level in levels], [lv.gap for lv in levels])
         self.field_stamp_s = stamp_to_s(msg.levels[0].grid.stamp)
 
+    def _on_grasp(self, msg: filter_pb2.GraspEvent) -> None:
+        """Grasp-triggered sample injection: attach (grasp) or drop (release) the held object's samples.
+
+        Raises ValueError (a counted rejection; the samples stay as they were) for
+        a grasp without object name (or with a robot link's), samples not in the
+        hand frame, a point list that is empty, not a multiple of 3 or
+        non-finite, or a cover radius that is negative or larger than the
+        filter's epsilon (Proposition 1). A grasp replaces any held object.
+        """
+        barrier = self.filter.field_barrier
+        if barrier is None:
+            return
+        if not msg.grasped:
+            barrier.samples.clear_held_object()
+            return
+        samples = msg.samples
+        if not msg.object_name:
+            raise ValueError("grasp event without object_name")
+        if samples.header.frame_id != HAND_FRAME:
+            raise ValueError(f"grasp samples in frame {samples.header.frame_id!r}, expected {HAND_FRAME!r}")
+        flat = np.asarray(samples.points, dtype=float)
+        if flat.size == 0 or flat.size % 3 or not np.all(np.isfinite(flat)):
+            raise ValueError(f"grasp samples: need finite (M, 3) points, got {flat.size} values")
+        radius, epsilon = float(samples.cover_radius_m), barrier.samples.epsilon_m
+        if not (math.isfinite(radius) and 0.0 <= radius <= epsilon):
+            raise ValueError(f"grasp samples: cover radius {radius!r} m not in [0, epsilon = {epsilon} m]")
+        if msg.object_name in barrier.samples.link_covers:
+            raise ValueError(f"grasp event: object name {msg.object_name!r} is a robot link")
+        barrier.samples.clear_held_object()
+        barrier.samples.add_held_object(flat.reshape(-1, 3), msg.object_name, radius)
+
     def _on_gripper(self, msg: robot_pb2.GripperState) -> None:
         width = float(msg.width_m)
         if not math.isfinite(width):
@@ -112,14 +162,13 @@ class FilterService:
         self.gripper_width_m = width
 
     def _on_state(self, msg: robot_pb2.JointState) -> None:
-        if len(msg.position) != 7 or len(msg.velocity) != 7:
-            raise ValueError("joint state must carry 7 positions and velocities")
+        """One filter tick; a malformed state still gets a (braking) command from the core."""
         t = stamp_to_s(msg.header.stamp)
         self.node.now_s = t
         out = self.filter.step(
             t,
-            np.asarray(msg.position),
-            np.asarray(msg.velocity),
+            np.asarray(msg.position, dtype=float),
+            np.asarray(msg.velocity, dtype=float),
             self.chunk,
             self.field_stamp_s,
             gripper_width_m=self.gripper_width_m,
@@ -140,11 +189,21 @@ class FilterService:
             grip.speed_m_s = 0.1
             self.node.publish(topics.GRIPPER_COMMAND, grip)
         self.ticks += 1
-        changed = out.diagnostics.status != self.last_status
-        self.last_status = out.diagnostics.status
-        if self.ticks % self.cfg.diagnostics_every_n == 1 or changed:
+        diag = out.diagnostics
+        new_min = False
+        if math.isfinite(diag.barrier_min_h):
+            self.barrier_ticks += 1
+            new_min = not diag.barrier_min_h >= self.min_h_since_start
+            self.min_h_since_start = min(self.min_h_since_start, diag.barrier_min_h)
+        changed = diag.status != self.last_status
+        self.last_status = diag.status
+        # every new minimum goes out, so the latest message always carries the run's min h
+        if self.ticks % self.cfg.diagnostics_every_n == 1 or changed or new_min:
             rejected = sum(v for k, v in self.node.counters.items() if k.startswith("rejected/"))
-            self.node.publish(topics.FILTER_DIAGNOSTICS, diagnostics_pb(out.diagnostics, rejected))
+            msg_out = diagnostics_pb(diag, rejected)
+            msg_out.ticks, msg_out.barrier_ticks = self.ticks, self.barrier_ticks
+            msg_out.min_h_since_start = self.min_h_since_start if self.barrier_ticks else math.nan
+            self.node.publish(topics.FILTER_DIAGNOSTICS, msg_out)
 
 
 def run(stack: StackConfig, bus: Bus) -> int:

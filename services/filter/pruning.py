@@ -39,12 +39,16 @@ class PrunedSolve:
         rounds: backend solves made.
         max_violation: max over all rows of G x - h at the last round's answer
             (NaN when that round had no answer).
+        violation: (m,) G x - h over every row at the last round's answer (None
+            when that round had no answer); callers can reuse it for their own
+            final check and active-row counts instead of another pass over G.
     """
 
     result: QPResult
     rows_used: np.ndarray
     rounds: int
     max_violation: float
+    violation: np.ndarray | None = None
 
 
 def prunable_mask(qp: FilterQP, names: Sequence[str]) -> np.ndarray:
@@ -95,17 +99,25 @@ class PrunedSolver:
 
     def initial_rows(self, qp: FilterQP, prunable: np.ndarray, z_ref: np.ndarray | None = None) -> np.ndarray:
         """(m,) bool: every non-prunable row and the k prunable rows of least slack at z_ref (0 if None)."""
+        return self._first_rows(
+            np.asarray(prunable, dtype=bool), qp.h if z_ref is None else qp.h - qp.G @ z_ref
+        )
+
+    def _first_rows(self, prunable: np.ndarray, slack: np.ndarray) -> np.ndarray:
+        """(m,) bool of the first round's rows, from the slack (m,) of every row at the reference point."""
         chosen = ~prunable
         candidates = np.flatnonzero(prunable)
         if candidates.size <= self._k:
             chosen[candidates] = True
             return chosen
-        slack = qp.h[candidates] if z_ref is None else qp.h[candidates] - qp.G[candidates] @ z_ref
-        chosen[candidates[np.argpartition(slack, self._k - 1)[: self._k]]] = True
+        chosen[candidates[np.argpartition(slack[candidates], self._k - 1)[: self._k]]] = True
         return chosen
 
     def solve(self, qp: FilterQP, prunable: np.ndarray, z_ref: np.ndarray | None = None) -> PrunedSolve:
         """Solve `qp` pruning the rows where `prunable` ((m,) bool) is True.
+
+        Every row is formed (the caller built the full QP) and every row is
+        checked at each round's answer; only the chosen rows reach the backend.
 
         Args:
             qp: the full QP.
@@ -116,8 +128,11 @@ class PrunedSolver:
         if prunable.shape != qp.h.shape:
             raise ValueError(f"PrunedSolver.solve: mask {prunable.shape} does not match h {qp.h.shape}")
         n = qp.q.shape[0]
-        chosen = self.initial_rows(qp, prunable, z_ref)
+        chosen = self._first_rows(prunable, qp.h if z_ref is None else qp.h - qp.G @ z_ref)
         total_ms = 0.0
+        worst = np.nan
+        rows = np.flatnonzero(chosen)
+        violation: np.ndarray | None = None
         for round_index in range(1, self._max_rounds + 1):
             rows = np.flatnonzero(chosen)
             backend = self._backend if round_index == 1 else self._refine
@@ -127,16 +142,30 @@ class PrunedSolver:
                 failed = QPBackend.failed(n, result.status, total_ms, f"round {round_index}: {result.detail}")
                 return PrunedSolve(result=failed, rows_used=rows, rounds=round_index, max_violation=np.nan)
             violation = qp.G @ result.x - qp.h
-            worst = float(np.max(violation, initial=-np.inf))
+            worst = float(violation.max(initial=-np.inf))
             if worst <= self._tol:
                 solved = QPResult(x=result.x, status=QPStatus.SOLVED, solve_ms=total_ms, detail=result.detail)
-                return PrunedSolve(result=solved, rows_used=rows, rounds=round_index, max_violation=worst)
+                return PrunedSolve(
+                    result=solved,
+                    rows_used=rows,
+                    rounds=round_index,
+                    max_violation=worst,
+                    violation=violation,
+                )
             violated = violation > self._tol
-            if np.any(violated & chosen):  # the backend missed a row it was given: more rows cannot help
+            if np.any(violated[rows]):  # the backend missed a row it was given: more rows cannot help
                 detail = f"round {round_index}: solver left a row violated by {worst:.3g}"
                 failed = QPBackend.failed(n, QPStatus.FAILED, total_ms, detail)
-                return PrunedSolve(result=failed, rows_used=rows, rounds=round_index, max_violation=worst)
+                return PrunedSolve(
+                    result=failed,
+                    rows_used=rows,
+                    rounds=round_index,
+                    max_violation=worst,
+                    violation=violation,
+                )
             chosen |= violated
         detail = f"pruning: rows still violated by {worst:.3g} after {self._max_rounds} rounds"
         failed = QPBackend.failed(n, QPStatus.MAX_ITER, total_ms, detail)
-        return PrunedSolve(result=failed, rows_used=rows, rounds=self._max_rounds, max_violation=worst)
+        return PrunedSolve(
+            result=failed, rows_used=rows, rounds=self._max_rounds, max_violation=worst, violation=violation
+        )

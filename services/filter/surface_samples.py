@@ -1,223 +1,44 @@
-"""Epsilon-cover of the FR3 collision surface and its motion with q (paper: robot surface samples).
+"""Robot surface samples (plus any held object) and their motion with q (paper: robot surface samples).
 
-Every link with collision geometry in the URDF (fr3_link0..7, fr3_hand and the
-two fingers) is sampled densely (area-weighted random points, fixed seed) and
-reduced by farthest-point sampling (FPS) until every dense point lies within
-`epsilon_m` of a sample. Samples are stored per link in the link frame of the
-pinocchio model and cached in an .npz keyed by the geometry, the config and
-`CODE_VERSION`, so a restart loads them in milliseconds.
-
-At run time `SurfaceSampleSet` maps q to sample positions (N, 3) m and point
-Jacobians (N, 3, 7): J_p = J_lin - [p - o_link]_x J_ang, with the link's
-world-aligned Jacobian. A grasped object is added as samples rigidly attached
-to the hand frame (paper, Sec. "Grasp-triggered Sample Injection"); the cover
-of its d-inflated bounding box comes from `epsilon_cover_of_box`.
+The epsilon-cover of every FR3 collision link comes from
+`services.filter.surface_cover` (built once, cached on disk). At run time
+`SurfaceSampleSet` maps q to the sample positions (N, 3) m and their
+Jacobians with one pinocchio pass: each sample is stored in the frame of
+the joint that carries it, so positions are one rigid transform per joint
+and the Jacobians are the arm's 6 x 7 spatial Jacobian plus a joint mask
+(`ChainPointJacobians`). A grasped object is added as samples rigidly
+attached to the hand frame (paper, Sec. "Grasp-triggered Sample Injection");
+the cover of its d-inflated bounding box comes from `epsilon_cover_of_box`.
 """
 
 from __future__ import annotations
 
-import hashlib
-import logging
-import math
-import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
+import pinocchio as pin
 
-from services.filter.collision_geometry import LinkGeometry, box_triangles, load_collision_geometry
-from services.filter.samples_config import SurfaceSamplesConfig
+from services.filter.collision_geometry import load_collision_geometry
+from services.filter.config import SurfaceSamplesConfig
+from services.filter.point_jacobians import ChainPointJacobians
+from services.filter.surface_cover import LinkCover, build_link_covers, epsilon_cover_of_box
 from vlpsa import fr3
 from vlpsa.kinematics import HAND_FRAME, FR3Kinematics
 
-log = logging.getLogger(__name__)
-
-# Bump when the sampling or the cache layout changes: old cache files are then ignored.
-CODE_VERSION = 1
-
-
-@dataclass(frozen=True, kw_only=True)
-class LinkCover:
-    """Samples of one link.
-
-    Attributes:
-        link: pinocchio frame name.
-        points: (K, 3) m in the link frame.
-        cover_radius_m: max over the link's dense points of the distance to the nearest sample.
-        dense_count: number of dense points FPS chose from.
-    """
-
-    link: str
-    points: np.ndarray
-    cover_radius_m: float
-    dense_count: int
-
-
-def sample_surface(triangles: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
-    """(count, 3) points uniform in area on the triangles (T, 3, 3)."""
-    a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
-    areas = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    picks = rng.choice(len(triangles), size=count, p=areas / areas.sum())
-    r1 = np.sqrt(rng.random(count))[:, None]
-    r2 = rng.random(count)[:, None]
-    return (1 - r1) * a[picks] + r1 * (1 - r2) * b[picks] + r1 * r2 * c[picks]
-
-
-def surface_area(triangles: np.ndarray) -> float:
-    """Total area (m^2) of the triangles (T, 3, 3)."""
-    edges1, edges2 = triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]
-    return float(0.5 * np.linalg.norm(np.cross(edges1, edges2), axis=1).sum())
-
-
-def farthest_point_cover(points: np.ndarray, epsilon: float) -> tuple[np.ndarray, float]:
-    """Greedy FPS over points (P, 3) until every point is within epsilon of a chosen one.
-
-    Starts at the point farthest from the centroid, so the result is deterministic.
-    Returns the chosen indices (K,) and the achieved cover radius (m), <= epsilon.
-    """
-    start = int(np.argmax(np.linalg.norm(points - points.mean(axis=0), axis=1)))
-    chosen = [start]
-    nearest = np.linalg.norm(points - points[start], axis=1)
-    while True:
-        far = int(np.argmax(nearest))
-        if nearest[far] <= epsilon:
-            return np.array(chosen), float(nearest[far])
-        chosen.append(far)
-        np.minimum(nearest, np.linalg.norm(points - points[far], axis=1), out=nearest)
-
-
-def cover_radius(dense: np.ndarray, samples: np.ndarray) -> float:
-    """Max over dense (P, 3) of the distance to the nearest of samples (K, 3), m."""
-    distances, _ = cKDTree(samples).query(dense)
-    return float(distances.max())
-
-
-def dense_count(triangles: np.ndarray, config: SurfaceSamplesConfig) -> int:
-    """Dense point count of one link: area * density, at least the configured floor."""
-    return max(config.min_dense_per_link, math.ceil(surface_area(triangles) * config.dense_per_m2))
-
-
-def cover_link(geometry: LinkGeometry, config: SurfaceSamplesConfig, link_number: int) -> LinkCover:
-    """Dense-sample one link (seed derived from config.seed and the link's place) and reduce by FPS."""
-    rng = np.random.default_rng([config.seed, link_number])
-    dense = sample_surface(geometry.triangles, dense_count(geometry.triangles, config), rng)
-    indices, radius = farthest_point_cover(dense, config.epsilon_m)
-    return LinkCover(link=geometry.link, points=dense[indices], cover_radius_m=radius, dense_count=len(dense))
-
-
-def epsilon_cover_of_box(
-    half_extents: np.ndarray, epsilon: float, pose_in_hand: np.ndarray | None = None
-) -> np.ndarray:
-    """Samples (M, 3) in the hand frame covering a box surface with radius <= epsilon.
-
-    Each face is cut into a grid of cells no longer than epsilon * sqrt(2) on a
-    side, and a sample sits at each cell centre; every face point is then
-    within half a cell diagonal (<= epsilon) of its own cell's sample, so the
-    bound is exact, not a dense-sampling estimate.
-
-    Args:
-        half_extents: (3,) m, half edge lengths of the box (e.g. the grasped
-            object's bounding box inflated by d).
-        epsilon: cover radius, m.
-        pose_in_hand: (4, 4) pose of the box centre and axes in the hand frame; identity when None.
-    """
-    half = np.asarray(half_extents, dtype=float)
-    if half.shape != (3,) or np.any(half <= 0) or not epsilon > 0:
-        raise ValueError(f"box: half_extents {half} must be 3 positives and epsilon {epsilon} > 0")
-    cell = epsilon * math.sqrt(2.0)
-    faces = []
-    for axis in range(3):
-        u, v = [k for k in range(3) if k != axis]
-        nu, nv = (max(1, math.ceil(2 * half[k] / cell)) for k in (u, v))
-        cu = -half[u] + (np.arange(nu) + 0.5) * (2 * half[u] / nu)
-        cv = -half[v] + (np.arange(nv) + 0.5) * (2 * half[v] / nv)
-        grid_u, grid_v = np.meshgrid(cu, cv, indexing="ij")
-        for sign in (-1.0, 1.0):
-            face = np.zeros((nu * nv, 3))
-            face[:, axis] = sign * half[axis]
-            face[:, u], face[:, v] = grid_u.ravel(), grid_v.ravel()
-            faces.append(face)
-    points = np.concatenate(faces)
-    if pose_in_hand is None:
-        return points
-    pose = np.asarray(pose_in_hand, dtype=float)
-    return points @ pose[:3, :3].T + pose[:3, 3]
-
-
-def box_surface_dense(half_extents: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
-    """(count, 3) random points uniform in area on a centred box surface (for checking covers)."""
-    triangles = box_triangles(2 * np.asarray(half_extents, float))
-    return sample_surface(triangles, count, np.random.default_rng(seed))
-
-
-def _cache_key(geometries: dict[str, LinkGeometry], config: SurfaceSamplesConfig) -> str:
-    digest = hashlib.sha256()
-    digest.update(f"v{CODE_VERSION} eps {config.epsilon_m!r} seed {config.seed} ".encode())
-    digest.update(f"density {config.dense_per_m2!r} floor {config.min_dense_per_link}".encode())
-    for name, geometry in geometries.items():
-        digest.update(f"|{name}: {geometry.descriptor}".encode())
-        for source in geometry.sources:
-            digest.update(hashlib.sha256(source.read_bytes()).digest())
-    return digest.hexdigest()
-
-
-def build_link_covers(
-    config: SurfaceSamplesConfig, urdf: Path | str | None = None
-) -> tuple[dict[str, LinkCover], bool]:
-    """The per-link covers, from the cache when its key matches, else built and cached.
-
-    Returns the covers (URDF link order) and whether they came from the cache.
-    """
-    geometries = load_collision_geometry(urdf if urdf is not None else fr3.urdf_path())
-    key = _cache_key(geometries, config)
-    path = config.resolved_cache_dir() / f"surface_samples_{key[:24]}.npz"
-    if path.is_file():
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                if str(data["key"]) == key:
-                    return {
-                        name: LinkCover(
-                            link=name,
-                            points=data[f"points/{name}"],
-                            cover_radius_m=float(data[f"cover/{name}"]),
-                            dense_count=int(data[f"dense/{name}"]),
-                        )
-                        for name in geometries
-                    }, True
-        except (OSError, KeyError, ValueError) as error:
-            log.warning("surface samples cache %s unreadable (%s); rebuilding", path, error)
-    start = time.perf_counter()
-    covers = {name: cover_link(g, config, i) for i, (name, g) in enumerate(geometries.items())}
-    log.info("built surface samples (eps %.3f m) in %.2f s", config.epsilon_m, time.perf_counter() - start)
-    arrays: dict[str, np.ndarray] = {"key": np.array(key)}
-    for name, cover in covers.items():
-        arrays[f"points/{name}"] = cover.points
-        arrays[f"cover/{name}"] = np.array(cover.cover_radius_m)
-        arrays[f"dense/{name}"] = np.array(cover.dense_count)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, **arrays)
-    tmp.replace(path)
-    return covers, False
-
-
-def _skew_batch(vectors: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) cross-product matrices of vectors (N, 3)."""
-    out = np.zeros((len(vectors), 3, 3))
-    x, y, z = vectors[:, 0], vectors[:, 1], vectors[:, 2]
-    out[:, 0, 1], out[:, 0, 2], out[:, 1, 2] = -z, y, -x
-    out[:, 1, 0], out[:, 2, 0], out[:, 2, 1] = z, -y, x
-    return out
+__all__ = ["LinkCover", "SurfaceSampleSet", "epsilon_cover_of_box"]
 
 
 class SurfaceSampleSet:
     """Robot surface samples (plus any held object) and their motion with q.
 
     Groups are the sampled links in URDF order, then held objects in the order
-    added; `link_index` maps each sample to `group_names`. Every group is fixed
-    in one pinocchio frame (held objects: `fr3_hand`), so positions and Jacobians
-    come from that frame's pose and world-aligned Jacobian.
+    added; `link_index` maps each sample to `group_names` and each group's
+    samples are contiguous (`group_starts`). Every group is fixed in one
+    pinocchio frame (held objects: `fr3_hand`) and is stored in the frame of
+    that frame's parent joint; `joint_frames(q)` runs pinocchio once per call
+    (its own data, independent of the kinematics' cache). `layout_version`
+    changes whenever `local_points` / `point_joint` do (width, held objects).
     """
 
     def __init__(
@@ -237,6 +58,11 @@ class SurfaceSampleSet:
         self._held: dict[str, np.ndarray] = {}
         self._held_radius: dict[str, float] = {}
         self.loaded_from_cache = loaded_from_cache
+        self._model = kinematics.model
+        self._data = self._model.createData()
+        self._base_pose = kinematics.base_pose
+        self._base_is_identity = bool(np.array_equal(self._base_pose, np.eye(4)))
+        self.layout_version = 0
         self._rebuild()
 
     @classmethod
@@ -268,7 +94,7 @@ class SurfaceSampleSet:
 
     @property
     def link_covers(self) -> dict[str, LinkCover]:
-        """Per-link covers (samples in the link frame, measured cover radius)."""
+        """Per-link covers (samples in the link frame, proven cover radius)."""
         return dict(self._covers)
 
     @property
@@ -279,7 +105,7 @@ class SurfaceSampleSet:
 
     @property
     def cover_radius_per_link_m(self) -> dict[str, float]:
-        """Achieved cover radius (m) of each link."""
+        """Achieved cover radius (m) of each link: a proven bound, <= epsilon (surface_cover)."""
         return {name: c.cover_radius_m for name, c in self._covers.items()}
 
     @property
@@ -293,6 +119,21 @@ class SurfaceSampleSet:
         return self._link_index.copy()
 
     @property
+    def group_starts(self) -> np.ndarray:
+        """(G,) int, index of each group's first sample (samples of a group are contiguous)."""
+        return self._group_starts.copy()
+
+    @property
+    def local_points(self) -> np.ndarray:
+        """(N, 3) m, every sample in the frame of its carrying joint (`point_joint`), at the current width."""
+        return self._local.copy()
+
+    @property
+    def point_joint(self) -> np.ndarray:
+        """(N,) int, the joint carrying each sample: 0 (the base) .. 7; `joint_frames` poses index it."""
+        return self._point_joint.copy()
+
+    @property
     def count(self) -> int:
         """N, the number of samples."""
         return len(self._link_index)
@@ -300,7 +141,7 @@ class SurfaceSampleSet:
     def set_gripper_width(self, width_m: float) -> None:
         """Move the finger samples to the opening `width_m` (each finger travels width / 2)."""
         self._gripper_width_m = float(np.clip(width_m, 0.0, fr3.GRIPPER_MAX_WIDTH_M))
-        self._rebuild()
+        self._apply_width()
 
     def add_held_object(
         self, points_in_hand_frame: np.ndarray, name: str, cover_radius_m: float = 0.0
@@ -328,37 +169,111 @@ class SurfaceSampleSet:
 
     # -- kinematics -------------------------------------------------------------------------------
 
+    def joint_frames(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World poses of the joint frames and the spatial Jacobian at q (7,) rad, from one pinocchio pass.
+
+        Returns:
+            poses (8, 4, 4): homogeneous world pose of frame j (0 = the base, j = joint j);
+            spatial (6, 7): world spatial Jacobian [v0; w] (services.filter.point_jacobians).
+
+        Raises:
+            ValueError: q is not of shape (7,).
+        """
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != (fr3.N_JOINTS,):
+            raise ValueError(f"q: expected shape ({fr3.N_JOINTS},), got {q.shape}")
+        pin.computeJointJacobians(self._model, self._data, q)
+        poses = np.empty((fr3.N_JOINTS + 1, 4, 4))
+        poses[0] = self._base_pose
+        for joint in range(1, fr3.N_JOINTS + 1):
+            poses[joint] = self._data.oMi[joint].homogeneous
+        if not self._base_is_identity:
+            poses[1:] = self._base_pose @ poses[1:]
+        jac = self._data.J  # base frame, [v of the point at the base origin; w]
+        if self._base_is_identity:
+            return poses, jac.copy()
+        spatial = np.empty((6, fr3.N_JOINTS))
+        rb, tb = self._base_pose[:3, :3], self._base_pose[:3, 3]
+        w = rb @ jac[3:]
+        spatial[3:] = w
+        # the world origin is the base point -rb^T tb: v0_world = rb v0_base + tb x w
+        spatial[:3] = rb @ jac[:3]
+        spatial[0] += tb[1] * w[2] - tb[2] * w[1]
+        spatial[1] += tb[2] * w[0] - tb[0] * w[2]
+        spatial[2] += tb[0] * w[1] - tb[1] * w[0]
+        return poses, spatial
+
+    def motion(self, q: np.ndarray) -> ChainPointJacobians:
+        """Sample positions (N, 3) m and Jacobians at q (7,) rad (numpy; see `joint_frames`)."""
+        poses, spatial = self.joint_frames(q)
+        points = np.empty((self.count, 3))
+        for block in self._blocks:
+            pose = poses[block.joint]
+            points[block.rows] = block.local @ pose[:3, :3].T + pose[:3, 3]
+        return ChainPointJacobians(points=points, spatial=spatial, mask=self._mask)
+
     def points_world(self, q: np.ndarray) -> np.ndarray:
         """(N, 3) m, sample positions in world at q (7,) rad."""
-        out = np.empty((self.count, 3))
-        for frame, rows, local in self._groups:
-            origin, rotation = self._kinematics.frame_pose(q, frame)
-            out[rows] = local @ rotation.T + origin
-        return out
+        return self.motion(q).points
 
     def jacobians(self, q: np.ndarray) -> np.ndarray:
         """(N, 3, 7) point Jacobians in world: d(points_world)/dq, m/rad."""
-        out = np.empty((self.count, 3, fr3.N_JOINTS))
-        for frame, rows, local in self._groups:
-            _, rotation = self._kinematics.frame_pose(q, frame)
-            jac = self._kinematics.frame_jacobian(q, frame)
-            offsets = local @ rotation.T  # p - o_link in world
-            out[rows] = jac[:3][None] - _skew_batch(offsets) @ jac[3:]
-        return out
+        return self.motion(q).dense()
+
+    def _joint_of(self, frame: str) -> tuple[int, np.ndarray, np.ndarray]:
+        """(parent joint, rotation, translation) of a frame in its joint's frame."""
+        if not self._model.existFrame(frame):
+            raise ValueError(f"surface samples: frame {frame!r} is not in the kinematic model")
+        data = self._model.frames[self._model.getFrameId(frame)]
+        return int(data.parentJoint), data.placement.rotation.copy(), data.placement.translation.copy()
 
     def _rebuild(self) -> None:
-        groups: list[tuple[str, str, np.ndarray]] = []
-        for name, cover in self._covers.items():
-            local = cover.points
-            if name in self._finger_axes:
-                local = local + 0.5 * self._gripper_width_m * self._finger_axes[name]
-            groups.append((name, name, local))
+        """Regroup the samples by carrying joint (after a held object changed)."""
+        groups = [(name, name, cover.points) for name, cover in self._covers.items()]
         groups += [(name, HAND_FRAME, points) for name, points in self._held.items()]
         self._group_names = [g[0] for g in groups]
-        self._groups = []
-        index, start = [], 0
-        for i, (_, frame, local) in enumerate(groups):
-            self._groups.append((frame, slice(start, start + len(local)), local))
-            index.append(np.full(len(local), i, dtype=np.int64))
-            start += len(local)
-        self._link_index = np.concatenate(index)
+        joints, bases, directions = [], [], []
+        for name, frame, local in groups:
+            joint, rotation, translation = self._joint_of(frame)
+            joints.append(joint)
+            bases.append(local @ rotation.T + translation)
+            # a finger slides along its prismatic axis by width / 2: that axis in the joint frame
+            axis = rotation @ self._finger_axes[name] if name in self._finger_axes else np.zeros(3)
+            directions.append(np.broadcast_to(axis, local.shape))
+        joint_array = np.array(joints)
+        if np.any(np.diff(joint_array) < 0):
+            raise ValueError(f"surface samples: groups must follow the chain order, got joints {joints}")
+        counts = [len(base) for base in bases]
+        self._group_starts = np.cumsum([0, *counts[:-1]])
+        self._link_index = np.repeat(np.arange(len(groups)), counts)
+        self._blocks = []
+        start = 0
+        for joint in np.unique(joint_array):
+            ours = [i for i, j in enumerate(joints) if j == joint]
+            base = np.concatenate([bases[i] for i in ours])
+            direction = np.concatenate([directions[i] for i in ours])
+            self._blocks.append(_JointBlock(int(joint), slice(start, start + len(base)), base, direction))
+            start += len(base)
+        point_joint = np.repeat(joint_array, counts)
+        self._point_joint = point_joint
+        # column k is joint k + 1: a point on joint j moves with joints 1..j
+        self._mask = (np.arange(fr3.N_JOINTS)[None, :] < point_joint[:, None]).astype(np.float64)
+        self._mask.setflags(write=False)
+        self._apply_width()
+
+    def _apply_width(self) -> None:
+        for block in self._blocks:
+            block.local = block.base + (0.5 * self._gripper_width_m) * block.direction
+        self._local = np.concatenate([block.local for block in self._blocks])
+        self.layout_version += 1
+
+
+@dataclass(eq=False)
+class _JointBlock:
+    """Samples carried by one joint (contiguous rows) in its frame; fingers shift along `direction`."""
+
+    joint: int
+    rows: slice
+    base: np.ndarray
+    direction: np.ndarray
+    local: np.ndarray = field(init=False)

@@ -52,6 +52,27 @@ class ClfRows:
     row_scale: float
     nominal_qd: np.ndarray
 
+    def tracking_command(self, joint_velocity_weight: float, slack_weight: float) -> tuple[np.ndarray, float]:
+        """(qd (7,) rad/s, slack): the filter QP's optimum under these CLF rows alone, in closed form.
+
+        The command the filter sends when no limit or barrier row is active:
+        min 0.5 w |qd - qd_nom|^2 + 0.5 p s^2 s.t. g . qd - s <= rhs, s >= 0.
+        qd_nom itself when it meets the CLF row; else, with excess = g . qd_nom - rhs > 0,
+        mu = excess / (|g|^2 / w + 1 / p), qd = qd_nom - mu g / w and s = mu / p.
+        (qd_nom is the damped least-squares rate, so near the target it can miss
+        the CLF by a hair; this is the pure tracking command, before any safety row.)
+
+        Args:
+            joint_velocity_weight: w.
+            slack_weight: p.
+        """
+        g = self.inequality.G[0, :N_QD]
+        excess = float(g @ self.nominal_qd - self.inequality.h[0])
+        if excess <= 0.0:
+            return self.nominal_qd.copy(), 0.0
+        mu = excess / (float(g @ g) / joint_velocity_weight + 1.0 / slack_weight)
+        return self.nominal_qd - (mu / joint_velocity_weight) * g, mu / slack_weight
+
     @property
     def position_error_m(self) -> float:
         return float(np.linalg.norm(self.error[:3]))

@@ -7,6 +7,11 @@ box of node centres [origin, origin + spacing (n - 1)] that level reads
 h = 0, grad h = 0, dh/dt = 0 (its walls are h = 0 boundary, so h stays
 continuous). The composed field h = max(h_c, h_f) therefore equals h_c
 outside the fine window.
+
+`sample_level` / `sample_dual` (and their numpy wrappers) launch per call;
+`DualQuery` is the per-tick path: the levels packed once into node tables
+(`pack_level`), then one recorded launch per query, the same interpolant up
+to float32 rounding.
 """
 
 from __future__ import annotations
@@ -163,3 +168,162 @@ def query_level(field: GridField, points: np.ndarray) -> dict[str, np.ndarray]:
 def query_dual(coarse: GridField, fine: GridField | None, points: np.ndarray) -> dict[str, np.ndarray]:
     """numpy in, numpy out: composed h/grad/dh_dt, the levels' (suffix _c, _f) and gap_c, gap_f."""
     return sample_dual(coarse, fine, points).numpy()
+
+
+@dataclass(frozen=True)
+class PackedLevel:
+    """A level ready for the per-tick kernels (`query_kernels.packed_trilinear`), on the field's device.
+
+    Attributes:
+        table: (nx, ny, nz) `query_kernels.node5` nodes [h, dh/dt, grad h].
+        origin: world position (m) of node (0, 0, 0).
+        spacing: node spacing (m).
+    """
+
+    table: wp.array
+    origin: wp.vec3
+    spacing: float
+
+    def launch_args(self) -> list:
+        """The three kernel arguments of this level, in `packed_trilinear` order."""
+        return [self.table, self.origin, self.spacing]
+
+
+def pack_level(level: GridField) -> PackedLevel:
+    """`level` packed into one node table (one launch on its device).
+
+    Raises:
+        ValueError: fewer than 2 nodes along an axis.
+    """
+    if min(level.shape) < 2:
+        raise ValueError(f"pack_level: a level needs >= 2 nodes a side, got {level.shape}")
+    table = wp.empty(level.shape, dtype=query_kernels.node5, device=level.device)
+    spacing = float(level.spacing_m)
+    wp.launch(
+        query_kernels.pack_nodes,
+        dim=level.shape,
+        inputs=[level.h, level.dh_dt, spacing],
+        outputs=[table],
+        device=level.device,
+    )
+    return PackedLevel(table=table, origin=wp.vec3(*(float(v) for v in level.origin_m)), spacing=spacing)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ComposedSample:
+    """`DualQuery.sample` at N points, host numpy (float32); L = 1 or 2 levels, coarse first.
+
+    On a CPU field these are views of the query's buffers: the next `sample` overwrites them.
+
+    Attributes:
+        h: (N,) composed h = max over the levels (m^2).
+        level_h: (L, N) each level's h_i.
+        grad: (L, N, 3) each level's grad h_i (m).
+        dh_dt: (L, N) each level's dh_i/dt (m^2/s).
+        gap: (L, N) Delta_i = h - h_i >= 0.
+    """
+
+    h: np.ndarray
+    level_h: np.ndarray
+    grad: np.ndarray
+    dh_dt: np.ndarray
+    gap: np.ndarray
+
+
+class DualQuery:
+    """Repeated point queries of one (dual) field with buffers and launches set up once.
+
+    Every level is packed once here (`pack_level`, one launch each), then each
+    `sample` is one recorded launch of `query_kernels.sample_composed`, which
+    samples both levels and composes them. Results equal `sample_dual` up to
+    float32 rounding (same interpolant, tested). On the
+    CPU the point buffer and the outputs are numpy views of the warp arrays,
+    so a sample costs no allocation and no argument packing.
+    """
+
+    def __init__(self, coarse: GridField, fine: GridField | None = None) -> None:
+        """Args:
+        coarse: the coarse level (or the only one).
+        fine: the fine level, on the coarse level's device; None for a single-level field.
+
+        Raises:
+            ValueError: the levels sit on different devices or a level has fewer than 2 nodes a side.
+        """
+        levels = (coarse,) if fine is None else (coarse, fine)
+        self._device = coarse.device
+        if any(level.device != self._device for level in levels):
+            raise ValueError(f"DualQuery: levels on {coarse.device} and {levels[-1].device}")
+        self._levels = levels
+        self._packed = [pack_level(level) for level in levels]
+        self._capacity = -1
+        self._launch: wp.Launch | None = None
+
+    @property
+    def n_levels(self) -> int:
+        return len(self._levels)
+
+    @property
+    def device(self) -> str:
+        return self._device
+
+    @property
+    def packed(self) -> tuple[PackedLevel, ...]:
+        """The packed levels, coarse first (for other kernels reading this field)."""
+        return tuple(self._packed)
+
+    def _allocate(self, n: int) -> None:
+        device, n_levels = self._device, len(self._levels)
+        self._points = wp.zeros(n, dtype=wp.vec3, device=device)
+        self._h = wp.zeros(n, dtype=wp.float32, device=device)
+        self._level_h = wp.zeros((n_levels, n), dtype=wp.float32, device=device)
+        self._grad = wp.zeros((n_levels, n), dtype=wp.vec3, device=device)
+        self._dh_dt = wp.zeros((n_levels, n), dtype=wp.float32, device=device)
+        self._gap = wp.zeros((n_levels, n), dtype=wp.float32, device=device)
+        fine = self._packed[-1]  # a placeholder when single-level: the kernel reads it only for L = 2
+        self._launch = wp.launch(
+            query_kernels.sample_composed,
+            dim=n,
+            inputs=[*self._packed[0].launch_args(), *fine.launch_args(), self._points],
+            outputs=[self._h, self._level_h, self._grad, self._dh_dt, self._gap],
+            device=device,
+            record_cmd=True,
+        )
+        self._on_host = wp.get_device(device).is_cpu
+        if self._on_host:
+            self._points_host = self._points.numpy()
+            self._views = ComposedSample(
+                h=self._h.numpy(),
+                level_h=self._level_h.numpy(),
+                grad=self._grad.numpy(),
+                dh_dt=self._dh_dt.numpy(),
+                gap=self._gap.numpy(),
+            )
+        self._capacity = n
+
+    def sample(self, points: np.ndarray) -> ComposedSample:
+        """The composed field and every level at world points (N, 3) m.
+
+        Raises:
+            ValueError: points not of shape (N, 3).
+        """
+        pts = np.asarray(points)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
+        if pts.shape[0] != self._capacity:
+            self._allocate(pts.shape[0])
+        assert self._launch is not None
+        if self._on_host:
+            self._points_host[...] = pts
+            self._launch.launch()
+            return self._views
+        self._points.assign(
+            wp.array(np.ascontiguousarray(pts, dtype=np.float32), dtype=wp.vec3, device=self._device)
+        )
+        self._launch.launch()
+        return ComposedSample(
+            h=self._h.numpy(),
+            level_h=self._level_h.numpy(),
+            grad=self._grad.numpy(),
+            dh_dt=self._dh_dt.numpy(),
+            gap=self._gap.numpy(),
+        )

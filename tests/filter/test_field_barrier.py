@@ -37,7 +37,7 @@ def kin() -> FR3Kinematics:
 
 @pytest.fixture(scope="module")
 def samples_config(tmp_path_factory: pytest.TempPathFactory) -> SurfaceSamplesConfig:
-    return SurfaceSamplesConfig(epsilon_m=0.05, dense_per_m2=50_000.0, cache_dir=tmp_path_factory.mktemp("s"))
+    return SurfaceSamplesConfig(epsilon_m=0.05, dense_radius_m=0.004, cache_dir=tmp_path_factory.mktemp("s"))
 
 
 @pytest.fixture(scope="module")
@@ -196,3 +196,132 @@ def test_node_decodes_a_safety_field_level_onto_the_cpu(x_wall: float) -> None:
     sample = query_level(decoded, points)
     np.testing.assert_allclose(sample["h"], x_wall - points[:, 0], atol=2e-3)  # float16 on the wire
     np.testing.assert_allclose(sample["dh_dt"], 0.0)
+
+
+def _smooth_field(seed: int, origin: np.ndarray, upper: np.ndarray, spacing: float) -> GridField:
+    """A smooth random field (sums of sines) with a nonzero dh/dt, on the CPU."""
+    rng = np.random.default_rng(seed)
+    shape = tuple(int(n) for n in np.round((upper - origin) / spacing) + 1)
+    x, y, z = (origin[a] + spacing * np.arange(shape[a]) for a in range(3))
+    grid = np.meshgrid(x, y, z, indexing="ij")
+    h = 0.05 + sum(0.02 * rng.random() * np.sin(rng.uniform(2, 6) * g + rng.uniform(0, 6)) for g in grid)
+    rate = 0.01 * np.cos(3.0 * grid[0]) * np.sin(2.0 * grid[2])
+    return GridField(
+        h=wp.array(h.astype(np.float32), dtype=wp.float32, device="cpu"),
+        dh_dt=wp.array(rate.astype(np.float32), dtype=wp.float32, device="cpu"),
+        origin_m=origin.copy(),
+        spacing_m=spacing,
+    )
+
+
+def _dual_fields() -> tuple[GridField, GridField]:
+    coarse = _smooth_field(1, ORIGIN, UPPER, SPACING)
+    fine = _smooth_field(2, np.array([0.0, -0.3, 0.2]), np.array([0.6, 0.3, 0.8]), 0.02)
+    return coarse, fine
+
+
+def _reference_rows(samples: SurfaceSampleSet, levels: list[GridField], q: np.ndarray, margin: float):
+    """The numpy path: motion + warp reference queries + PointBarrier.update (the kernel's oracle)."""
+    from services.filter.constraints.point_barrier import PointBarrier
+    from services.poisson.queries import query_dual
+
+    points = samples.points_world(q)
+    ref = query_dual(levels[0], levels[1] if len(levels) > 1 else None, points)
+    keys = "cf"[: len(levels)]
+    grad = np.stack([ref[f"grad_{k}"] for k in keys]) if len(levels) > 1 else ref["grad_c"][None]
+    dh_dt = np.stack([ref[f"dh_dt_{k}"] for k in keys]) if len(levels) > 1 else ref["dh_dt_c"][None]
+    gap = np.stack([ref[f"gap_{k}"] for k in keys]) if len(levels) > 1 else np.zeros((1, len(points)))
+    h = ref["h"].astype(np.float64) - margin
+    block = PointBarrier(alpha_per_s=ALPHA)
+    block.update(np.broadcast_to(h, gap.shape), grad, dh_dt, np.maximum(gap, 0.0), samples.jacobians(q))
+    return block.compute_qp_inequalities(STATE_AT_HOME, DT), h
+
+
+STATE_AT_HOME = FilterState(time_s=0.0, q=fr3.Q_HOME, qd_prev=np.zeros(7))
+
+
+@pytest.mark.parametrize("n_levels", [1, 2])
+def test_kernel_rows_equal_the_numpy_reference(
+    kin: FR3Kinematics, samples_config: SurfaceSamplesConfig, n_levels: int
+) -> None:
+    """One launch (points, both levels, rows) against motion + sample_dual + PointBarrier.update."""
+    from services.filter.surface_samples import epsilon_cover_of_box
+
+    own = SurfaceSampleSet.from_config(samples_config, kin)  # a held object is added: not the shared fixture
+    levels = list(_dual_fields())[:n_levels]
+    barrier = FieldBarrier(_barrier_config(samples_config), samples=own)
+    barrier.set_field(levels)
+    q = np.clip(fr3.Q_HOME + np.random.default_rng(4).uniform(-0.4, 0.4, 7), fr3.Q_MIN, fr3.Q_MAX)
+    for width, held in ((0.06, False), (0.02, True)):  # layout changes: finger width, then a held box
+        if held:
+            own.add_held_object(epsilon_cover_of_box(np.array([0.03, 0.02, 0.05]), 0.02), "box", 0.02)
+        update = barrier.update(q, gripper_width_m=width, field_age_s=0.05)
+        assert update is not None and update.n_points == own.count and update.n_levels == n_levels
+        rows = barrier.compute_qp_inequalities(STATE_AT_HOME, DT)
+        margin = barrier.config.stale_margin_per_s * 0.05
+        ref, h = _reference_rows(own, levels, q, margin)
+        assert rows.G.shape == ref.G.shape == (n_levels * own.count, 8)
+        np.testing.assert_allclose(rows.G, ref.G, rtol=0, atol=1e-5 * np.abs(ref.G).max())
+        np.testing.assert_allclose(rows.h, ref.h, rtol=0, atol=1e-5)
+        assert update.min_h == pytest.approx(h.min(), abs=1e-6)
+        index = own.link_index
+        for i, name in enumerate(own.group_names):
+            assert update.min_h_per_group[name] == pytest.approx(h[index == i].min(), abs=1e-6), name
+        base_rows = np.tile(index == 0, n_levels)
+        assert not rows.G[:, 7].any() and not rows.G[base_rows].any()  # no slack; the base does not move
+    assert "box" in update.min_h_per_group
+    assert update.active_rows is None
+    barrier._rows_kernel._on_host = False  # the device branch (upload, launch, download) on the CPU arrays
+    barrier.update(q, gripper_width_m=0.02, field_age_s=0.05)
+    copied = barrier.compute_qp_inequalities(STATE_AT_HOME, DT)
+    np.testing.assert_array_equal(copied.G, rows.G)
+    np.testing.assert_array_equal(copied.h, rows.h)
+    barrier.record_active_rows(12)
+    assert barrier.last_update.active_rows == 12
+
+
+def test_stale_margin_lowers_h_in_every_row(
+    samples: SurfaceSampleSet, samples_config: SurfaceSamplesConfig
+) -> None:
+    rate = 0.08
+    barrier = FieldBarrier(_barrier_config(samples_config, stale_margin_per_s=rate), samples=samples)
+    barrier.set_field(list(_dual_fields()))
+    fresh = barrier.update(fr3.Q_HOME, field_age_s=0.0)
+    rows_fresh = barrier.compute_qp_inequalities(STATE_AT_HOME, DT)
+    old = barrier.update(fr3.Q_HOME, field_age_s=0.15)
+    rows_old = barrier.compute_qp_inequalities(STATE_AT_HOME, DT)
+    np.testing.assert_array_equal(rows_old.G, rows_fresh.G)
+    np.testing.assert_allclose(rows_fresh.h - rows_old.h, ALPHA * rate * 0.15, atol=1e-12)
+    assert old.stale_margin == pytest.approx(rate * 0.15) and old.field_age_s == 0.15
+    assert fresh.min_h - old.min_h == pytest.approx(rate * 0.15, abs=1e-12)
+    for name, value in fresh.min_h_per_group.items():
+        assert value - old.min_h_per_group[name] == pytest.approx(rate * 0.15, abs=1e-12)
+    skewed = barrier.update(fr3.Q_HOME, field_age_s=-0.01)  # a stamp from the future counts as age 0
+    assert skewed.stale_margin == 0.0 and skewed.min_h == fresh.min_h
+    with pytest.raises(ValueError, match="field_age_s"):
+        barrier.update(fr3.Q_HOME, field_age_s=float("nan"))
+    with pytest.raises(ConfigError, match="stale_margin_per_s"):
+        BarrierConfig(stale_margin_per_s=-1.0)
+    assert BarrierConfig().stale_margin_per_s > 0.0
+
+
+def test_non_finite_field_is_rejected_and_the_rows_are_kept(
+    samples: SurfaceSampleSet, samples_config: SurfaceSamplesConfig, x_wall: float
+) -> None:
+    barrier = FieldBarrier(_barrier_config(samples_config), samples=samples)
+    barrier.set_field([_plane_field(x_wall)])
+    barrier.update(fr3.Q_HOME)
+    before = barrier.compute_qp_inequalities(STATE_AT_HOME, DT)
+    bad = _plane_field(x_wall)
+    values = bad.h.numpy()
+    values[...] = np.nan
+    barrier.set_field([bad])
+    with pytest.raises(ValueError, match="non-finite"):
+        barrier.update(fr3.Q_HOME)
+    barrier.set_field([_plane_field(x_wall)])
+    with pytest.raises(ValueError, match="levels"):
+        barrier.set_field([])
+    assert barrier.has_field
+    barrier.clear_field()
+    assert not barrier.has_field and barrier.update(fr3.Q_HOME) is None
+    assert before.n_rows == samples.count

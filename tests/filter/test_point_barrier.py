@@ -7,6 +7,7 @@ import pytest
 
 from services.filter.constraints.base import N_QD, N_VARS, SLACK_INDEX, FilterState
 from services.filter.constraints.point_barrier import PointBarrier
+from services.filter.point_jacobians import ChainPointJacobians
 from services.filter.qp.piqp import PiqpBackend
 from services.filter.safety_filter import build_filter_qp
 
@@ -160,3 +161,48 @@ def test_update_rejects_bad_input(field: str, bad: np.ndarray) -> None:
 def test_alpha_must_be_positive(alpha: float) -> None:
     with pytest.raises(ValueError):
         PointBarrier(alpha_per_s=alpha)
+
+
+def _chain(rng: np.random.Generator, n: int) -> tuple[ChainPointJacobians, np.ndarray]:
+    """Random points on a random 7-joint chain and their dense Jacobians built column by column."""
+    points = rng.normal(size=(n, 3))
+    spatial = rng.normal(size=(6, N_QD))
+    joint = rng.integers(0, N_QD + 1, size=n)
+    mask = (np.arange(N_QD)[None, :] < joint[:, None]).astype(float)
+    dense = np.zeros((n, 3, N_QD))
+    for i in range(n):
+        for k in range(joint[i]):
+            dense[i, :, k] = spatial[:3, k] + np.cross(spatial[3:, k], points[i])  # v0 + w x p
+    return ChainPointJacobians(points=points, spatial=spatial, mask=mask), dense
+
+
+def test_chain_jacobians_give_the_same_rows_as_dense_ones() -> None:
+    rng = np.random.default_rng(7)
+    L, N = 2, 40
+    chain, dense = _chain(rng, N)
+    np.testing.assert_allclose(chain.dense(), dense, atol=1e-12)
+    h, grad, dh_dt, gap, _ = _random_data(rng, L, N)
+    a, b = PointBarrier(alpha_per_s=2.0), PointBarrier(alpha_per_s=2.0)
+    a.update(h, grad, dh_dt, gap, dense)
+    b.update(h, grad, dh_dt, gap, chain)
+    rows_a, rows_b = a.compute_qp_inequalities(STATE, DT_S), b.compute_qp_inequalities(STATE, DT_S)
+    np.testing.assert_allclose(rows_b.G, rows_a.G, atol=1e-12)
+    np.testing.assert_array_equal(rows_b.h, rows_a.h)
+    bad = ChainPointJacobians(points=np.full((N, 3), np.nan), spatial=chain.spatial, mask=chain.mask)
+    with pytest.raises(ValueError, match=r"jacobians\.points"):
+        b.update(h, grad, dh_dt, gap, bad)
+
+
+def test_set_rows_stores_checked_rows() -> None:
+    block = PointBarrier(alpha_per_s=1.0)
+    G, h = np.zeros((6, N_VARS)), np.ones(6)
+    block.set_rows(G, h, (2, 3))
+    assert block.shape == (2, 3) and block.compute_qp_inequalities(STATE, DT_S).G is G
+    for bad_G, bad_h, shape in (
+        (np.zeros((5, N_VARS)), np.ones(5), (2, 3)),
+        (np.full((6, N_VARS), np.inf), np.ones(6), (2, 3)),
+        (G, np.full(6, np.nan), (2, 3)),
+    ):
+        with pytest.raises(ValueError, match="set_rows"):
+            block.set_rows(bad_G, bad_h, shape)
+    assert block.compute_qp_inequalities(STATE, DT_S).G is G  # the checked rows are kept

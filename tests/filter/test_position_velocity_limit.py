@@ -1,4 +1,4 @@
-"""PositionVelocityLimit: URDF parameters, the libfranka curve, limits at and far from the position limits."""
+"""PositionVelocityLimit: datasheet and URDF parameters, the libfranka curve, at and far from the limits."""
 
 from __future__ import annotations
 
@@ -74,9 +74,59 @@ def test_block_rows_are_the_joint_box(params: PositionVelocityParams) -> None:
     assert np.all(rows.G[:N_QD, :N_QD] == np.eye(N_QD))
 
 
-def test_default_reads_urdf() -> None:
+def _libfranka_fr3(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """libfranka's FR3 computeLower/UpperLimitsJointVelocity, transcribed constant by constant."""
+
+    def sq(x: float) -> float:
+        return float(np.sqrt(max(0.0, x)))
+
+    upper = [
+        min(2.62, max(0.0, -0.30 + sq(12.0 * (2.75010 - q[0])))),
+        min(2.62, max(0.0, -0.20 + sq(5.17 * (1.79180 - q[1])))),
+        min(2.62, max(0.0, -0.20 + sq(7.00 * (2.90650 - q[2])))),
+        min(2.62, max(0.0, -0.30 + sq(8.00 * (-0.1458 - q[3])))),
+        min(5.26, max(0.0, -0.35 + sq(34.0 * (2.81010 - q[4])))),
+        min(4.18, max(0.0, -0.35 + sq(11.0 * (4.52050 - q[5])))),
+        min(5.26, max(0.0, -0.35 + sq(34.0 * (3.01960 - q[6])))),
+    ]
+    lower = [
+        max(-2.62, min(0.0, 0.30 - sq(12.0 * (2.75010 + q[0])))),
+        max(-2.62, min(0.0, 0.20 - sq(5.17 * (1.79180 + q[1])))),
+        max(-2.62, min(0.0, 0.20 - sq(7.00 * (2.90650 + q[2])))),
+        max(-2.62, min(0.0, 0.30 - sq(8.00 * (3.04810 + q[3])))),
+        max(-5.26, min(0.0, 0.35 - sq(34.0 * (2.81010 + q[4])))),
+        max(-4.18, min(0.0, 0.35 - sq(11.0 * (-0.54092 + q[5])))),
+        max(-5.26, min(0.0, 0.35 - sq(34.0 * (3.01960 + q[6])))),
+    ]
+    return np.array(lower), np.array(upper)
+
+
+def test_datasheet_params_are_libfranka_fr3_rate_limiter() -> None:
+    params = PositionVelocityParams.datasheet()
+    rng = np.random.default_rng(5)
+    for q in rng.uniform(fr3.Q_MIN - 0.1, fr3.Q_MAX + 0.1, size=(300, N_QD)):
+        lower, upper = position_velocity_bounds(q, params)
+        expect_lower, expect_upper = _libfranka_fr3(q)
+        np.testing.assert_allclose(lower, expect_lower, rtol=0.0, atol=1e-12)
+        np.testing.assert_allclose(upper, expect_upper, rtol=0.0, atol=1e-12)
+    # the curve pairs with the datasheet position limits: open 0.05 rad inside them, (almost) shut at them
+    assert np.all(position_velocity_bounds(fr3.Q_MAX - 0.05, params)[1] > 0.1)
+    assert np.all(position_velocity_bounds(fr3.Q_MIN + 0.05, params)[0] < -0.1)
+    assert np.all(position_velocity_bounds(fr3.Q_MAX, params)[1] < 0.005)
+    assert np.all(position_velocity_bounds(fr3.Q_MIN, params)[0] > -0.005)
+
+
+def test_default_block_is_the_datasheet_curve_less_libfranka_eps() -> None:
     block = PositionVelocityLimit()
-    assert block.params.deceleration[1] == 2.585
+    datasheet = PositionVelocityParams.datasheet()
+    for field in ("deceleration", "velocity_offset", "q_lower", "q_upper", "qd_max"):
+        np.testing.assert_array_equal(getattr(block.params, field), getattr(datasheet, field))
+    middle = 0.5 * (fr3.Q_MIN + fr3.Q_MAX)
+    lower, upper = block.bounds(middle)
+    np.testing.assert_allclose(upper, fr3.QD_MAX - 1e-3)
+    np.testing.assert_allclose(lower, -fr3.QD_MAX + 1e-3)
+    with pytest.raises(ValueError, match="tolerance_rad_s"):
+        PositionVelocityLimit(tolerance_rad_s=-1e-3)
 
 
 def test_missing_attribute_is_an_error(tmp_path) -> None:

@@ -46,6 +46,7 @@ def test_pruned_equals_full_and_meets_every_row(backend_name: str, seed: int) ->
         assert pruned.result.ok, pruned.result.detail
         assert np.max(qp.G @ pruned.result.x - qp.h) <= 1e-7
         np.testing.assert_allclose(pruned.result.x, full.x, atol=1e-6)
+        np.testing.assert_allclose(pruned.violation, qp.G @ pruned.result.x - qp.h, atol=1e-15)
         assert pruned.rows_used.size < qp.h.size  # it did prune
         assert np.all(np.isin(np.flatnonzero(~mask), pruned.rows_used))  # fixed rows always kept
 
@@ -72,3 +73,29 @@ def test_infeasible_subset_is_reported(backend_name: str) -> None:
     mask[16:] = True
     pruned = PrunedSolver(make_backend(backend_name), max_rows=8).solve(bad, mask)
     assert not pruned.result.ok
+
+
+def test_first_round_takes_the_k_rows_of_least_slack_at_the_reference() -> None:
+    qp = random_filter_qp(5, n_rows=300)
+    mask = prunable_mask(qp, ["point_barrier[0]"])
+    z_ref = np.random.default_rng(6).normal(size=N_VARS) * 0.3
+    chosen = PrunedSolver(make_backend("daqp"), max_rows=20).initial_rows(qp, mask, z_ref)
+    slack = qp.h - qp.G @ z_ref
+    assert np.all(chosen[~mask])  # the fixed rows, always
+    picked = np.flatnonzero(chosen & mask)
+    assert picked.size == 20
+    assert slack[picked].max() <= np.sort(slack[mask])[19]  # exactly the 20 smallest slacks
+    without_ref = PrunedSolver(make_backend("daqp"), max_rows=20).initial_rows(qp, mask)
+    assert qp.h[without_ref & mask].max() <= np.sort(qp.h[mask])[19]  # z = 0: the smallest h
+
+
+@pytest.mark.parametrize("backend_name", known_backends())
+def test_rows_missed_by_the_first_round_are_added_until_all_hold(backend_name: str) -> None:
+    """z_ref far from the optimum: round 1 misses active rows, later rounds add them (= full solve)."""
+    qp = random_filter_qp(2)
+    full = make_backend(backend_name).solve(qp.P, qp.q, qp.G, qp.h)
+    mask = prunable_mask(qp, ["point_barrier[0]"])
+    pruned = PrunedSolver(make_backend(backend_name), max_rows=4, max_rounds=10).solve(qp, mask, -full.x)
+    assert pruned.result.ok and pruned.rounds > 1
+    assert np.max(qp.G @ pruned.result.x - qp.h) <= 1e-7
+    np.testing.assert_allclose(pruned.result.x, full.x, atol=1e-6)

@@ -10,6 +10,8 @@ import pytest
 
 from services.filter.config import FilterConfig, QPConfig, TrackingConfig
 from services.filter.constraints.base import N_VARS, Constraint, FilterState, Inequality
+from services.filter.qp.daqp import DaqpBackend
+from services.filter.qp.piqp import PiqpBackend
 from services.filter.qp.registry import known_backends
 from services.filter.safety_filter import FilterStatus, SafetyFilter, brake_command
 from services.filter.tracking import ClfTracking
@@ -109,7 +111,7 @@ def test_diagnostics_of_a_tracking_tick(kin: FR3Kinematics) -> None:
     diag = out.diagnostics
     assert diag.status == FilterStatus.OK and diag.healthy and diag.detail == ""
     assert out.gripper_closed is True
-    assert diag.n_constraints == 2 + 3 * 14
+    assert diag.n_constraints == 2 + 4 * 14
     assert diag.barrier_enabled is False  # enabled in config, but no barrier blocks yet
     assert diag.chunk_age_s == pytest.approx(0.5)
     assert diag.field_age_s == pytest.approx(0.05)
@@ -120,6 +122,13 @@ def test_diagnostics_of_a_tracking_tick(kin: FR3Kinematics) -> None:
     assert np.all(np.abs(out.qd_cmd) <= fr3.QDD_MAX * DT + TOL)
     assert np.linalg.norm(diag.qd_nominal) > np.linalg.norm(out.qd_cmd)
     assert diag.clf_slack > 0.0 and diag.clf_value > 0.0 and diag.solve_ms > 0.0
+    # The acceleration rows bind exactly on the joints commanded at +-QDD_MAX dt, and the
+    # CLF row binds with slack: the arm cannot yet go as fast as the tracking asks.
+    at_limit = int(np.sum(np.abs(np.abs(out.qd_cmd) - fr3.QDD_MAX * DT) < 1e-7))
+    assert diag.active_blocks == {"clf": 1, "acceleration_limit": at_limit} and at_limit >= 1
+    assert diag.active_rows == at_limit + 1
+    assert diag.intervention_norm == pytest.approx(np.linalg.norm(out.qd_cmd - diag.qd_nominal))
+    assert diag.input_errors == 0 and diag.barrier_min_h_per_group == {}
 
 
 def test_qp_can_be_inspected(kin: FR3Kinematics) -> None:
@@ -137,8 +146,14 @@ def test_qp_can_be_inspected(kin: FR3Kinematics) -> None:
     # qd_nom realises xdot_d + k e through the TCP Jacobian (damped least squares: close to exact here).
     twist = kin.tcp_jacobian(fr3.Q_HOME) @ clf.nominal_qd
     np.testing.assert_allclose(twist, desired.twist + tracking.nominal_gain * clf.error, atol=2e-3)
-    assert list(qp.rows) == ["clf", "velocity_limit", "acceleration_limit", "joint_position_limit"]
-    assert qp.G.shape == (44, N_VARS) and qp.h.shape == (44,)
+    assert list(qp.rows) == [
+        "clf",
+        "velocity_limit",
+        "position_velocity_limit",
+        "acceleration_limit",
+        "joint_position_limit",
+    ]
+    assert qp.G.shape == (58, N_VARS) and qp.h.shape == (58,)
     np.testing.assert_allclose(qp.h[qp.rows["acceleration_limit"]], np.tile(fr3.QDD_MAX * DT, 2))
 
 
@@ -164,7 +179,7 @@ def test_barrier_blocks_plug_in(kin: FR3Kinematics, enabled: bool) -> None:
     out = filt.step(0.3, fr3.Q_HOME, np.zeros(7), chunk, 0.3)
     assert out.diagnostics.status == FilterStatus.OK
     assert out.diagnostics.barrier_enabled is enabled
-    assert out.diagnostics.n_constraints == 44 + (1 if enabled else 0)
+    assert out.diagnostics.n_constraints == 58 + (1 if enabled else 0)
     if enabled:
         assert out.qd_cmd[0] <= -0.002 + TOL
     else:
@@ -228,6 +243,20 @@ def test_stale_field_brakes(kin: FR3Kinematics, stamp: float | None, detail: str
     assert out.diagnostics.status == FilterStatus.FIELD_STALE
     assert detail in out.diagnostics.detail
     np.testing.assert_array_equal(out.qd_cmd, np.zeros(7))
+    # a non-finite stamp is malformed input; an old or missing field is not
+    assert filt.input_error_counts["field"] == (1 if stamp is not None and np.isnan(stamp) else 0)
+
+
+def test_field_older_than_100_ms_brakes_by_default(kin: FR3Kinematics) -> None:
+    assert FilterConfig().field_max_age_s == 0.1
+    filt = _filter(kin)
+    chunk = _line_chunk(kin, fr3.Q_HOME, offset=np.array([0.0, 0.2, 0.0]))
+    fresh = filt.step(0.3, fr3.Q_HOME, np.zeros(7), chunk, 0.3 - 0.099)
+    assert fresh.diagnostics.status == FilterStatus.OK
+    stale = filt.step(0.301, fr3.Q_HOME, fresh.qd_cmd, chunk, 0.301 - 0.1012)
+    assert stale.diagnostics.status == FilterStatus.FIELD_STALE
+    assert "0.101 s old (max 0.100 s)" in stale.diagnostics.detail
+    np.testing.assert_allclose(stale.qd_cmd, brake_command(fresh.qd_cmd, DT))
 
 
 @pytest.mark.parametrize("overrides", [{"field_max_age_s": None}, {"barriers_enabled": False}])
@@ -237,8 +266,19 @@ def test_field_age_is_ignored_when_not_needed(kin: FR3Kinematics, overrides: dic
     assert filt.step(1.0, fr3.Q_HOME, np.zeros(7), chunk, None).diagnostics.status == FilterStatus.OK
 
 
-@pytest.mark.parametrize("what", ["q", "qd", "time", "q_none", "q_shape"])
-def test_bad_state_brakes(kin: FR3Kinematics, what: str) -> None:
+@pytest.mark.parametrize(
+    ("what", "detail"),
+    [
+        ("q", "q has non-finite entries"),
+        ("qd", "qd_measured has non-finite entries"),
+        ("time", "time_s is missing, not a number or non-finite"),
+        ("q_none", "q is missing"),
+        ("q_shape", "q has shape (6,), expected (7,)"),
+        ("qd_shape", "qd_measured has shape (8,), expected (7,)"),
+        ("q_text", "q is not numeric"),
+    ],
+)
+def test_bad_state_brakes_and_is_counted(kin: FR3Kinematics, what: str, detail: str) -> None:
     filt = _filter(kin)
     chunk = _line_chunk(kin, fr3.Q_HOME, offset=np.array([0.0, 0.2, 0.0]))
     first = filt.step(0.1, fr3.Q_HOME, np.zeros(7), chunk, 0.1)
@@ -251,13 +291,22 @@ def test_bad_state_brakes(kin: FR3Kinematics, what: str) -> None:
         t = np.nan
     elif what == "q_none":
         q = None
-    else:
+    elif what == "q_shape":
         q = q[:6]
+    elif what == "qd_shape":
+        qd = np.zeros(8)
+    else:
+        q = ["a"] * 7
     out = filt.step(t, q, qd, chunk, 0.101)
     assert out.diagnostics.status == FilterStatus.NO_STATE
-    assert "non-finite" in out.diagnostics.detail
+    assert out.diagnostics.detail == detail
     assert np.all(np.isfinite(out.qd_cmd))
     np.testing.assert_allclose(out.qd_cmd, brake_command(first.qd_cmd, DT))
+    assert filt.input_error_counts == {"state": 1, "chunk": 0, "field": 0}
+    assert out.diagnostics.input_errors == 1
+    # A good tick afterwards is OK again; the counter keeps the error.
+    again = filt.step(0.102, fr3.Q_HOME, np.zeros(7), chunk, 0.102)
+    assert again.diagnostics.status == FilterStatus.OK and again.diagnostics.input_errors == 1
 
 
 @pytest.mark.parametrize("time_s", [None, "soon"])
@@ -265,6 +314,45 @@ def test_non_numeric_time_brakes(kin: FR3Kinematics, time_s: object) -> None:
     out = _filter(kin).step(time_s, fr3.Q_HOME, np.zeros(7), None, None)  # type: ignore[arg-type]
     assert out.diagnostics.status == FilterStatus.NO_STATE
     assert "time_s" in out.diagnostics.detail
+
+
+class _NanRows(Constraint):
+    """A barrier block whose data went bad: one row with a NaN bound."""
+
+    name = "nan_barrier"
+
+    def compute_qp_inequalities(self, state: FilterState, dt_s: float) -> Inequality:
+        G = np.zeros((1, N_VARS))
+        G[0, 0] = 1.0
+        return Inequality(G=G, h=np.array([np.nan]))
+
+
+def test_non_finite_barrier_rows_brake_as_bad_field(kin: FR3Kinematics) -> None:
+    filt = SafetyFilter(FilterConfig(), kin, barriers=[_HalfSpace(1.0), _NanRows()])
+    chunk = _line_chunk(kin, fr3.Q_HOME, offset=np.array([0.0, 0.2, 0.0]))
+    qd = np.full(7, 0.1)
+    out = filt.step(0.1, fr3.Q_HOME, qd, chunk, 0.1)
+    assert out.diagnostics.status == FilterStatus.BAD_FIELD
+    assert out.diagnostics.detail == "barrier block nan_barrier[1] has non-finite rows"
+    np.testing.assert_allclose(out.qd_cmd, brake_command(qd, DT))
+    assert filt.input_error_counts == {"state": 0, "chunk": 0, "field": 1}
+    assert out.diagnostics.input_errors == 1
+    # the nominal was computed: the intervention is the brake's distance from it
+    assert out.diagnostics.intervention_norm == pytest.approx(
+        np.linalg.norm(out.qd_cmd - out.diagnostics.qd_nominal)
+    )
+
+
+@pytest.mark.parametrize("backend", [PiqpBackend(max_iter=1), DaqpBackend(iter_limit=1)])
+def test_solver_failure_brakes(kin: FR3Kinematics, backend: object) -> None:
+    filt = SafetyFilter(FilterConfig(), kin, backend=backend)  # type: ignore[arg-type]
+    chunk = _line_chunk(kin, fr3.Q_HOME, offset=np.array([0.0, 0.2, 0.0]))
+    qd = np.array([0.3, -0.2, 0.1, 0.0, 0.004, -0.5, 0.2])
+    out = filt.step(0.2, fr3.Q_HOME, qd, chunk, 0.2)
+    assert out.diagnostics.status == FilterStatus.INFEASIBLE_BRAKE
+    assert "QP max_iter" in out.diagnostics.detail
+    np.testing.assert_allclose(out.qd_cmd, [0.29, -0.19, 0.09, 0.0, 0.0, -0.49, 0.19], atol=1e-15)
+    assert out.diagnostics.solve_ms > 0.0 and out.diagnostics.input_errors == 0
 
 
 def test_internal_errors_brake_instead_of_raising(kin: FR3Kinematics) -> None:
@@ -289,6 +377,9 @@ def test_non_finite_chunk_brakes(kin: FR3Kinematics) -> None:
     out = filt.step(0.1, fr3.Q_HOME, np.zeros(7), chunk, 0.1)
     assert out.diagnostics.status == FilterStatus.NO_CHUNK
     assert "non-finite" in out.diagnostics.detail
+    filt.step(0.101, fr3.Q_HOME, np.zeros(7), chunk, 0.101)
+    assert filt.input_error_counts["chunk"] == 2  # every tick braked on it counts
+    assert filt.step(0.102, fr3.Q_HOME, np.zeros(7), None, 0.102).diagnostics.input_errors == 2
 
 
 def test_disabled_filter_brakes(kin: FR3Kinematics) -> None:
@@ -298,6 +389,77 @@ def test_disabled_filter_brakes(kin: FR3Kinematics) -> None:
     assert filt.step(0.1, fr3.Q_HOME, np.zeros(7), chunk, 0.1).diagnostics.status == FilterStatus.DISABLED
     filt.set_enabled(True)
     assert filt.step(0.101, fr3.Q_HOME, np.zeros(7), chunk, 0.1).diagnostics.status == FilterStatus.OK
+
+
+@pytest.mark.parametrize("backend", known_backends())
+def test_no_active_constraint_means_the_nominal_command(kin: FR3Kinematics, backend: str) -> None:
+    """Minimal intervention: whenever no limit or barrier row is active, qd_cmd = qd_nominal."""
+    q = fr3.Q_HOME.copy()
+    chunk = _line_chunk(
+        kin, q, offset=np.array([0.01, 0.03, -0.01]), rotation_change=np.array([0.0, 0.0, 0.05])
+    )
+    config = FilterConfig(qp=QPConfig(backend=backend))
+    filt = SafetyFilter(config, kin, barriers=[_HalfSpace(10.0)])  # a barrier row that never binds
+    qd, free, clf = np.zeros(7), 0, 0
+    for i in range(1000):
+        t = i * DT
+        out = filt.step(t, q, qd, chunk, t)
+        diag = out.diagnostics
+        assert diag.status == FilterStatus.OK
+        if diag.active_rows == 0:
+            free += 1
+            np.testing.assert_allclose(out.qd_cmd, diag.qd_nominal, rtol=0.0, atol=1e-9)
+            assert diag.intervention_norm < 1e-9 and diag.active_blocks == {}
+        elif set(diag.active_blocks) == {"clf"}:  # the CLF row binds: in qd_nominal as well
+            clf += 1
+            np.testing.assert_allclose(out.qd_cmd, diag.qd_nominal, rtol=0.0, atol=1e-9)
+        else:  # only the acceleration ramp from rest binds
+            assert set(diag.active_blocks) <= {"acceleration_limit", "clf"} and i < 20
+        qd = out.qd_cmd
+        q = q + qd * DT
+    assert free + clf >= 980 and free >= 10
+
+
+# libfranka's FR3 rate limiter, transcribed literally (computeUpper/LowerLimitsJointVelocity):
+# joint -> (qd_max, c, k, a_upper, a_lower) for min(qd_max, max(0, -c + sqrt(max(0, k (a_upper - q)))))
+# and max(-qd_max, min(0, c - sqrt(max(0, k (q - a_lower))))).
+LIBFRANKA_FR3 = {1: (2.62, 0.20, 5.17, 1.79180, -1.79180), 5: (4.18, 0.35, 11.0, 4.52050, 0.54092)}
+
+
+@pytest.mark.parametrize(("joint", "side"), [(1, +1), (5, -1)])
+def test_position_dependent_velocity_limit_caps_motion_towards_a_limit(
+    kin: FR3Kinematics, joint: int, side: int
+) -> None:
+    """Nominal motion towards a position limit: the speed follows libfranka's FR3 curve, no faster."""
+    qd_max, c, k, a_upper, a_lower = LIBFRANKA_FR3[joint]
+    q = fr3.Q_HOME.copy()
+    q[joint] = (fr3.Q_MAX if side > 0 else fr3.Q_MIN)[joint] - side * 0.15
+    q_goal = q.copy()
+    q_goal[joint] += side * 0.6
+    (p, R), (p_goal, R_goal) = kin.tcp_pose(q), kin.tcp_pose(q_goal)
+    chunk = _line_chunk(kin, q, offset=p_goal - p, rotation_change=pin.log3(R_goal @ R.T), duration_s=0.4)
+    filt = _filter(kin)
+    qd, binding, fastest = np.zeros(7), 0, 0.0
+    for i in range(600):
+        out = filt.step(i * DT, q, qd, chunk, i * DT)
+        assert out.diagnostics.status == FilterStatus.OK
+        qd = out.qd_cmd
+        if side > 0:
+            bound = min(qd_max, max(0.0, -c + np.sqrt(max(0.0, k * (a_upper - q[joint])))))
+        else:
+            bound = min(qd_max, max(0.0, -c + np.sqrt(max(0.0, k * (q[joint] - a_lower)))))
+        towards = side * qd[joint]
+        assert towards <= bound - fr3.LIMIT_EPS + 1e-9, (i, towards, bound)
+        if towards > bound - fr3.LIMIT_EPS - 1e-7:
+            binding += 1
+            assert "position_velocity_limit" in out.diagnostics.active_blocks
+        fastest = max(fastest, towards)
+        q = q + qd * DT
+    assert binding >= 10 and fastest > 0.5  # the curve, not another limit, held the joint back
+    margin = filt.config.limits.position_margin_rad
+    assert side * (q[joint] - (fr3.Q_MAX if side > 0 else fr3.Q_MIN)[joint]) == pytest.approx(
+        -margin, abs=1e-6
+    )
 
 
 def test_joint_position_limit_holds_near_a_limit(kin: FR3Kinematics) -> None:

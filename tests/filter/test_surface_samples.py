@@ -16,33 +16,31 @@ import pytest
 from scipy.spatial import cKDTree
 
 from services.filter.collision_geometry import load_collision_geometry, read_stl
-from services.filter.samples_config import SurfaceSamplesConfig
-from services.filter.surface_samples import (
-    SurfaceSampleSet,
+from services.filter.config import SurfaceSamplesConfig
+from services.filter.surface_cover import (
+    bisect_to_edge,
     box_surface_dense,
     build_link_covers,
     cover_radius,
-    dense_count,
+    dense_vertices,
     epsilon_cover_of_box,
     sample_surface,
     surface_area,
 )
+from services.filter.surface_samples import SurfaceSampleSet
 from vlpsa import fr3
-from vlpsa.kinematics import HAND_FRAME
+from vlpsa.errors import ConfigError
+from vlpsa.kinematics import HAND_FRAME, FR3Kinematics
 
 EPS = 0.02
-# Gap of the dense sampling at the default 4e5 points/m^2 (mean spacing ~1.6 mm): an independent
-# dense point lies within the gap of some build dense point, which lies within the measured cover
-# radius of a sample (triangle inequality), so the independent cover radius is at most cover + gap.
-# Measured over all links and five check seeds: largest gap 3.2 mm (random sampling leaves holes
-# ~2x the mean spacing), largest excess of the independent cover radius over epsilon 1.0 mm;
-# 4 mm is the gap bound with a margin.
-DENSE_GAP_M = 0.004
+DENSE = 0.0015  # a coarser dense set than the default 1 mm keeps the build at a few seconds
 
 
 @pytest.fixture(scope="module")
 def config(tmp_path_factory: pytest.TempPathFactory) -> SurfaceSamplesConfig:
-    return SurfaceSamplesConfig(epsilon_m=EPS, cache_dir=tmp_path_factory.mktemp("samples"))
+    return SurfaceSamplesConfig(
+        epsilon_m=EPS, dense_radius_m=DENSE, cache_dir=tmp_path_factory.mktemp("samples")
+    )
 
 
 @pytest.fixture(scope="module")
@@ -74,32 +72,68 @@ def test_every_link_is_sampled(samples: SurfaceSampleSet, geometry: dict) -> Non
     assert samples.link_index.shape == (samples.count,)
     per_link = [len(c.points) for c in samples.link_covers.values()]
     assert np.array_equal(np.bincount(samples.link_index), per_link)
+    assert np.array_equal(samples.group_starts, np.cumsum([0, *per_link[:-1]]))
     assert samples.cover_radius_m <= EPS
 
 
-def test_cover_radius_against_independent_dense_sampling(
-    samples: SurfaceSampleSet, geometry: dict, config: SurfaceSamplesConfig
-) -> None:
+def test_cover_radius_holds_on_the_continuous_surface(samples: SurfaceSampleSet, geometry: dict) -> None:
+    """Fresh dense random points (2e6 / m^2) on every link are all within epsilon of a sample.
+
+    The reported radius is a proven bound (dense radius + FPS radius), so it is
+    at least what any sampling measures; the cover is tight, not wasteful.
+    """
     for number, (name, cover) in enumerate(samples.link_covers.items()):
-        assert cover.cover_radius_m <= EPS, name
-        rng = np.random.default_rng([config.seed + 1000, number])
-        check = sample_surface(geometry[name].triangles, dense_count(geometry[name].triangles, config), rng)
-        assert cover_radius(check, cover.points) <= EPS + DENSE_GAP_M, name
+        triangles = geometry[name].triangles
+        count = max(20_000, math.ceil(surface_area(triangles) * 2e6))
+        check = sample_surface(triangles, count, np.random.default_rng([1000, number]))
+        measured = cover_radius(check, cover.points)
+        assert measured <= cover.cover_radius_m <= EPS, (name, measured, cover.cover_radius_m)
+        assert measured > 0.85 * EPS, (name, measured)
 
 
-def test_cache_round_trip_and_rebuild_on_new_epsilon(tmp_path) -> None:
-    coarse = SurfaceSamplesConfig(epsilon_m=0.04, dense_per_m2=50_000.0, cache_dir=tmp_path)
+def test_dense_vertices_cover_a_sliver_within_their_radius() -> None:
+    """Longest-edge bisection: every edge <= sqrt(3) delta, area kept, and every point within delta."""
+    sliver = np.array([[[0.0, 0.0, 0.0], [0.3, 0.0, 0.0], [0.1, 0.004, 0.0]]])
+    delta = 0.002
+    pieces = bisect_to_edge(sliver, math.sqrt(3) * delta)
+    edges = np.linalg.norm(pieces - np.roll(pieces, 1, axis=1), axis=2)
+    assert edges.max() <= math.sqrt(3) * delta + 1e-15
+    assert surface_area(pieces) == pytest.approx(surface_area(sliver), rel=1e-12)
+    dense = dense_vertices(sliver, delta)
+    assert len(np.unique(dense, axis=0)) == len(dense)
+    check = sample_surface(sliver, 50_000, np.random.default_rng(0))
+    assert cover_radius(check, dense) <= delta
+    with pytest.raises(ValueError, match="max_edge_m"):
+        bisect_to_edge(sliver, 0.0)
+    with pytest.raises(ValueError, match="dense_radius_m"):
+        dense_vertices(sliver, 1e-6)
+
+
+def test_cache_round_trip_rebuild_on_new_config_and_version(tmp_path, monkeypatch) -> None:
+    from services.filter import surface_cover
+
+    coarse = SurfaceSamplesConfig(epsilon_m=0.05, dense_radius_m=0.005, cache_dir=tmp_path)
     first, cached_first = build_link_covers(coarse)
     second, cached_second = build_link_covers(coarse)
     assert not cached_first and cached_second
     for name in first:
         assert np.array_equal(first[name].points, second[name].points)
-        assert first[name].cover_radius_m == second[name].cover_radius_m
-    finer = SurfaceSamplesConfig(epsilon_m=0.03, dense_per_m2=50_000.0, cache_dir=tmp_path)
+        assert first[name].cover_radius_m == second[name].cover_radius_m <= 0.05
+    finer = SurfaceSamplesConfig(epsilon_m=0.04, dense_radius_m=0.005, cache_dir=tmp_path)
     third, cached_third = build_link_covers(finer)
     assert not cached_third
     assert sum(len(c.points) for c in third.values()) > sum(len(c.points) for c in first.values())
-    assert len(list(tmp_path.glob("*.npz"))) == 2
+    monkeypatch.setattr(surface_cover, "CODE_VERSION", surface_cover.CODE_VERSION + 1)
+    _, cached_bumped = build_link_covers(coarse)
+    assert not cached_bumped  # a new code version never reads an old cache
+    assert len(list(tmp_path.glob("*.npz"))) == 3
+
+
+def test_samples_config_validation() -> None:
+    with pytest.raises(ConfigError, match=r"samples\.dense_radius_m"):
+        SurfaceSamplesConfig(epsilon_m=0.02, dense_radius_m=0.011)
+    with pytest.raises(ConfigError, match=r"samples\.epsilon_m"):
+        SurfaceSamplesConfig(epsilon_m=0.0)
 
 
 def test_point_jacobians_match_finite_differences(samples: SurfaceSampleSet) -> None:
@@ -116,6 +150,44 @@ def test_point_jacobians_match_finite_differences(samples: SurfaceSampleSet) -> 
             assert np.max(np.abs(numeric - jac[:, :, j])) < 1e-6, j
     finally:
         samples.clear_held_object()
+
+
+def test_motion_on_a_moved_base_matches_frame_poses_and_finite_differences(
+    samples: SurfaceSampleSet, geometry: dict
+) -> None:
+    """One pinocchio pass (joint frames + spatial Jacobian) against FR3Kinematics' per-frame poses."""
+    from scipy.spatial.transform import Rotation
+
+    base = np.eye(4)
+    base[:3, :3] = Rotation.from_euler("xyz", [0.1, -0.2, 0.3]).as_matrix()
+    base[:3, 3] = [0.3, -0.1, 0.2]
+    kin = FR3Kinematics(base_pose=base)
+    axes = {n: g.prismatic_axis for n, g in geometry.items() if g.prismatic_axis is not None}
+    moved = SurfaceSampleSet(samples.link_covers, kin, epsilon_m=EPS, finger_axes=axes)
+    moved.set_gripper_width(0.05)
+    q = np.clip(_random_q(7), fr3.Q_MIN + 1e-3, fr3.Q_MAX - 1e-3)
+    motion = moved.motion(q)
+    for i, name in enumerate(moved.group_names):
+        origin, rotation = kin.frame_pose(q, name)
+        local = samples.link_covers[name].points + (0.025 * axes[name] if name in axes else 0.0)
+        np.testing.assert_allclose(
+            motion.points[moved.link_index == i], local @ rotation.T + origin, atol=1e-12
+        )
+    jac = motion.dense()
+    step = 1e-6
+    for j in range(fr3.N_JOINTS):
+        dq = np.zeros(fr3.N_JOINTS)
+        dq[j] = step
+        numeric = (moved.points_world(q + dq) - moved.points_world(q - dq)) / (2 * step)
+        assert np.max(np.abs(numeric - jac[:, :, j])) < 1e-6, j
+    grad = np.random.default_rng(3).normal(size=(2, moved.count, 3))
+    np.testing.assert_allclose(motion.project(grad), np.einsum("lnk,nkj->lnj", grad, jac), atol=1e-12)
+    assert not jac[moved.link_index == 0].any()  # the base link does not move
+    version = moved.layout_version
+    moved.set_gripper_width(0.02)
+    assert moved.layout_version != version
+    with pytest.raises(ValueError, match="shape"):
+        moved.motion(np.zeros(6))
 
 
 def _dense_world(triangles_world: np.ndarray, seed: int) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""The tracking CLF: pose error, exact dV/dt, row scaling and the CLF-only nominal command."""
+"""The tracking CLF: pose error, exact dV/dt, row scaling, the nominal rate and the CLF-only command."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import pytest
 
 from services.filter.config import TrackingConfig
 from services.filter.constraints.base import N_QD, SLACK_INDEX
+from services.filter.qp.registry import known_backends, make_backend
 from services.filter.tracking import ClfTracking
 from services.filter.trajectory import DesiredState
 from vlpsa import fr3
@@ -108,3 +109,34 @@ def test_at_the_target_and_at_rest_nothing_moves(kin: FR3Kinematics) -> None:
     assert rows.value == pytest.approx(0.0, abs=1e-20)
     np.testing.assert_allclose(rows.nominal_qd, 0.0, atol=1e-12)
     assert rows.inequality.h[0] == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("backend", known_backends())
+def test_tracking_command_is_the_clf_only_qp_optimum(kin: FR3Kinematics, backend: str) -> None:
+    """The closed form equals a real solve of the filter objective under the CLF rows alone."""
+    rng = np.random.default_rng(3)
+    config = TrackingConfig()
+    tracking = ClfTracking(config)
+    solver = make_backend(backend)
+    binding = 0
+    for _ in range(12):
+        q = rng.uniform(fr3.Q_MIN + 0.3, fr3.Q_MAX - 0.3)
+        position, rotation = kin.tcp_pose(q)
+        # small errors with a fast target: the damped nominal then misses the CLF row by a little
+        scale = rng.choice([1e-5, 1e-3, 0.05])
+        desired = _desired(
+            position + rng.normal(scale=scale, size=3),
+            pin.exp3(rng.normal(scale=scale, size=3)) @ rotation,
+            rng.normal(scale=0.3, size=6),
+        )
+        rows = tracking.compute(position, rotation, kin.tcp_jacobian(q), desired)
+        qd, slack = rows.tracking_command(config.joint_velocity_weight, config.slack_weight)
+        P = np.diag([config.joint_velocity_weight] * N_QD + [config.slack_weight])
+        c = np.append(-config.joint_velocity_weight * rows.nominal_qd, 0.0)
+        result = solver.solve(P, c, rows.inequality.G, rows.inequality.h)
+        assert result.ok
+        np.testing.assert_allclose(qd, result.x[:N_QD], atol=1e-7)
+        assert slack == pytest.approx(result.x[SLACK_INDEX], abs=1e-7)
+        assert rows.inequality.G[0] @ np.append(qd, slack) <= rows.inequality.h[0] + 1e-12
+        binding += slack > 0.0
+    assert 0 < binding < 12  # both branches of the closed form were exercised

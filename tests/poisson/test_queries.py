@@ -120,3 +120,62 @@ def test_field_rate_is_a_low_passed_finite_difference(device: str) -> None:
     assert not smooth.update(arr(np.zeros((3, 3, 3), np.float32)), 0.4).numpy().any()  # new shape: reset
     with pytest.raises(ValueError, match="time_constant_s"):
         FieldRate(-1.0)
+
+
+def _dual_pair(device: str) -> tuple[GridField, GridField, np.ndarray]:
+    rng = np.random.default_rng(5)
+    coarse = _field(
+        rng.random((7, 6, 8)), rng.standard_normal((7, 6, 8)), np.array([-0.1, 0.0, 0.1]), 0.2, device
+    )
+    fine = _field(
+        rng.random((9, 9, 9)), rng.standard_normal((9, 9, 9)), np.array([0.3, 0.2, 0.4]), 0.07, device
+    )
+    pts = np.concatenate(
+        [
+            np.array([-0.1, 0.0, 0.1]) + rng.random((300, 3)) * [1.2, 1.0, 1.4],  # inside coarse, some fine
+            [[np.nan, 0.5, 0.5], [5.0, 5.0, 5.0], [0.3, 0.2, 0.4]],  # NaN, outside both, a fine node
+        ]
+    )
+    return coarse, fine, pts
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_dual_query_equals_sample_dual(device: str) -> None:
+    """The per-tick path (packed nodes, one recorded launch) against the reference kernels."""
+    from services.poisson.queries import DualQuery
+
+    coarse, fine, pts = _dual_pair(device)
+    ref = query_dual(coarse, fine, pts)
+    query = DualQuery(coarse, fine)
+    assert query.n_levels == 2
+    for points in (pts, pts[:50], pts):  # a new count reallocates; going back works too
+        got = query.sample(points)
+        n = len(points)
+        scale = 1e-5 * max(1.0, float(np.abs(ref["grad_c"]).max()))
+        np.testing.assert_allclose(got.h, ref["h"][:n], atol=1e-6)
+        for i, level in enumerate("cf"):
+            np.testing.assert_allclose(got.level_h[i], ref[f"h_{level}"][:n], atol=1e-6)
+            np.testing.assert_allclose(got.dh_dt[i], ref[f"dh_dt_{level}"][:n], atol=1e-5)
+            np.testing.assert_allclose(got.grad[i], ref[f"grad_{level}"][:n], atol=scale)
+            np.testing.assert_allclose(got.gap[i], ref[f"gap_{level}"][:n], atol=1e-6)
+    assert np.all(got.gap >= 0) and np.all(got.gap.min(axis=0) == 0)
+    assert not got.h[300:302].any() and not got.grad[:, 300:302].any()  # NaN and outside read 0
+    copied = DualQuery(coarse, fine)
+    copied.sample(pts)
+    copied._on_host = False  # the device branch (upload, launch, download) on the CPU arrays
+    again = copied.sample(pts)
+    np.testing.assert_array_equal(again.h, query.sample(pts).h)
+    np.testing.assert_array_equal(again.grad, query.sample(pts).grad)
+    single = DualQuery(coarse).sample(pts)
+    np.testing.assert_allclose(single.h, query_level(coarse, pts)["h"], atol=1e-6)
+    assert single.level_h.shape == (1, len(pts)) and not single.gap.any()
+
+
+def test_dual_query_rejects_bad_input() -> None:
+    from services.poisson.queries import DualQuery, pack_level
+
+    coarse, fine, _ = _dual_pair("cpu")
+    with pytest.raises(ValueError, match=r"shape \(N, 3\)"):
+        DualQuery(coarse, fine).sample(np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="2 nodes a side"):
+        pack_level(_field(np.zeros((1, 3, 3)), np.zeros((1, 3, 3)), np.zeros(3), 0.1, "cpu"))

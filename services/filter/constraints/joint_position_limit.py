@@ -1,4 +1,4 @@
-"""Joint position limit: q + qd dt stays inside [Q_MIN + margin, Q_MAX - margin]."""
+"""Joint position limit as a barrier: q + qd dt stays inside [Q_MIN + margin, Q_MAX - margin]."""
 
 from __future__ import annotations
 
@@ -9,9 +9,12 @@ from vlpsa import fr3
 
 
 class JointPositionLimit(Constraint):
-    """Keeps the next position inside the limits shrunk by a margin.
+    """Keeps the next position inside the datasheet limits shrunk by a margin.
 
-    With d_up = max(Q_MAX - margin - q, 0) and d_lo = max(q - Q_MIN - margin, 0):
+    A discrete-time barrier per joint and side: with the barriers
+    d_up = max(Q_MAX - margin - q, 0) and d_lo = max(q - Q_MIN - margin, 0),
+    d(t + dt) >= 0 after one tick, and the speed towards the limit stays below
+    what can still be braked away:
 
         -min(d_lo / dt, v_brake(d_lo)) <= qd <= min(d_up / dt, v_brake(d_up)),
         v_brake(d) = sqrt(2 * braking_fraction * QDD_MAX * d),

@@ -12,7 +12,9 @@ proportion to its disagreement. As rows G z <= h on z = [qd (7), slack]:
     G row = [-(grad_h^T J), 0],   h row = alpha (h + gap) + dh_dt.
 
 The Poisson field is queried elsewhere (services.poisson.queries); this block
-only takes the tick's arrays through `update`.
+only takes the tick's arrays through `update`. The point Jacobians come
+either dense, (N, 3, 7), or as `ChainPointJacobians` (the arm's spatial
+Jacobian and a joint mask), whose rows cost one matmul for every point.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from services.filter.constraints.base import N_QD, N_VARS, Constraint, FilterState, Inequality
+from services.filter.point_jacobians import ChainPointJacobians
 
 
 def _as_finite(name: str, value: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
@@ -80,7 +83,7 @@ class PointBarrier(Constraint):
         grad: np.ndarray,
         dh_dt: np.ndarray,
         gap: np.ndarray | None,
-        jacobians: np.ndarray,
+        jacobians: np.ndarray | ChainPointJacobians,
     ) -> None:
         """Store one tick's field samples and point Jacobians, building the rows.
 
@@ -89,7 +92,8 @@ class PointBarrier(Constraint):
             grad: (L, N, 3) world gradient of h.
             dh_dt: (L, N) partial time derivative of h (moving obstacles), per s.
             gap: (L, N) OR-composition gap Delta >= 0; None means zeros (no relaxation).
-            jacobians: (N, 3, 7) world linear-velocity Jacobians of the points, m/rad.
+            jacobians: (N, 3, 7) world linear-velocity Jacobians of the points, m/rad,
+                or the same as `ChainPointJacobians` of N points.
 
         Raises:
             ValueError: wrong shape, non-finite entry or negative gap (the stored
@@ -105,13 +109,39 @@ class PointBarrier(Constraint):
         gap_arr = np.zeros((L, N)) if gap is None else _as_finite("gap", gap, (L, N))
         if np.any(gap_arr < 0.0):
             raise ValueError("PointBarrier.update: gap has negative entries (Delta = |h - h_i| >= 0)")
-        jac_arr = _as_finite("jacobians", jacobians, (N, 3, N_QD))
         # d h_ln / d qd = grad_ln^T J_n : (L, N, 7)
-        dh_dqd = np.einsum("lnk,nkj->lnj", grad_arr, jac_arr)
-        G = np.zeros((L * N, N_VARS))
-        G[:, :N_QD] = -dh_dqd.reshape(L * N, N_QD)
+        if isinstance(jacobians, ChainPointJacobians):
+            _as_finite("jacobians.points", jacobians.points, (N, 3))
+            _as_finite("jacobians.spatial", jacobians.spatial, (6, N_QD))
+            _as_finite("jacobians.mask", jacobians.mask, (N, N_QD))
+            dh_dqd = jacobians.project(grad_arr)
+        else:
+            jac_arr = _as_finite("jacobians", jacobians, (N, 3, N_QD))
+            dh_dqd = np.einsum("lnk,nkj->lnj", grad_arr, jac_arr)
+        G = np.empty((L * N, N_VARS))
+        np.negative(dh_dqd.reshape(L * N, N_QD), out=G[:, :N_QD])
+        G[:, N_QD:] = 0.0
         rhs = (self._alpha * (h_arr + gap_arr) + dh_dt_arr).reshape(L * N)
         self._rows, self._shape = Inequality(G=G, h=rhs), (L, N)
+
+    def set_rows(self, G: np.ndarray, h: np.ndarray, shape: tuple[int, int]) -> None:
+        """Store rows built elsewhere by the same formula (the field barrier's kernel).
+
+        Args:
+            G: (L * N, 8) rows, row l * N + n for level l and point n (taken, not copied).
+            h: (L * N,) right-hand sides.
+            shape: (L, N).
+
+        Raises:
+            ValueError: wrong shape or a non-finite entry (the stored rows are then kept).
+        """
+        levels, points = (int(v) for v in shape)
+        n_rows = levels * points
+        if G.shape != (n_rows, N_VARS) or h.shape != (n_rows,):
+            raise ValueError(f"PointBarrier.set_rows: G {G.shape} and h {h.shape} for shape {shape}")
+        if not (np.isfinite(G).all() and np.isfinite(h).all()):
+            raise ValueError("PointBarrier.set_rows: rows have non-finite entries")
+        self._rows, self._shape = Inequality(G=G, h=h), (levels, points)
 
     def compute_qp_inequalities(self, state: FilterState, dt_s: float) -> Inequality | None:
         """The stored rows (independent of state and dt), None when empty."""

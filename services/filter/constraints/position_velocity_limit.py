@@ -1,23 +1,23 @@
-"""FR3 position-based joint velocity limit (libfranka's `JointVelocityLimitsConfig`).
+"""FR3 position-based joint velocity limit (the datasheet curve libfranka's rate limiter uses).
 
 Franka's FR3 lowers the allowed joint speed towards a joint's position limit,
-so that the joint can still brake in time. Per joint i, with the URDF's
-`<position_based_velocity_limits deceleration_limit= velocity_offset=>` and
-`<limit lower= upper= velocity=>`:
+so that the joint can still brake in time. Per joint i, with a deceleration
+`decel`, an offset `offset` and the curve's own position limits:
 
     qd_max(q) = min(QD_MAX,  max(0, -offset + sqrt(max(0, 2 decel (q_upper - q)))))
     qd_min(q) = max(-QD_MAX, min(0,  offset - sqrt(max(0, 2 decel (q - q_lower)))))
 
-This is the curve libfranka (>= 0.15, `joint_velocity_limits.h`) evaluates from
-the robot's URDF; the older hard-coded `computeUpperLimitsJointVelocity` in
-`rate_limiting.h` has the same form with an older parameter set. libfranka
-subtracts a small tolerance as well (`tolerance_rad_s` here, default 0); the
-bounds are clamped so that qd = 0 is always allowed.
-
-The offset belongs with the URDF position limit it was tuned for, so by
-default both come from franky-sim's `fr3.urdf` (`fr3.urdf_path()`); they are
-wider than the datasheet limits `fr3.Q_MIN` / `fr3.Q_MAX`, which
-`JointPositionLimit` keeps enforcing on its own.
+By default the parameters are the datasheet's ("Limits for Franka Research 3"),
+as libfranka's FR3 `computeUpperLimitsJointVelocity` /
+`computeLowerLimitsJointVelocity` hard-code them (`fr3.QD_POS_*`); their
+q_lower / q_upper belong with the datasheet position limits `fr3.Q_MIN` /
+`fr3.Q_MAX` that `JointPositionLimit` enforces and franky-sim's MJCF carries.
+`PositionVelocityParams.from_urdf` reads the newer URDF parametrisation
+(`<position_based_velocity_limits>`, libfranka >= 0.15's
+`JointVelocityLimitsConfig`), whose offsets pair with the URDF's wider limits;
+never mix the two halves. A tolerance (default `fr3.LIMIT_EPS`, libfranka's
+kLimitEps) is taken off both bounds; they are clamped so that qd = 0 is always
+allowed.
 """
 
 from __future__ import annotations
@@ -60,6 +60,17 @@ class PositionVelocityParams:
             raise ValueError("PositionVelocityParams: deceleration and qd_max must be > 0, offset >= 0")
         if np.any(self.q_lower >= self.q_upper):
             raise ValueError("PositionVelocityParams: q_lower must be < q_upper")
+
+    @classmethod
+    def datasheet(cls) -> PositionVelocityParams:
+        """The datasheet curve (libfranka's FR3 rate limiter): `fr3.QD_POS_*` and `fr3.QD_MAX`."""
+        return cls(
+            deceleration=fr3.QD_POS_DECEL,
+            velocity_offset=fr3.QD_POS_OFFSET,
+            q_lower=fr3.QD_POS_Q_LOWER,
+            q_upper=fr3.QD_POS_Q_UPPER,
+            qd_max=fr3.QD_MAX,
+        )
 
     @classmethod
     def from_urdf(
@@ -122,17 +133,19 @@ class PositionVelocityLimit(Constraint):
 
     name = "position_velocity_limit"
 
-    def __init__(self, *, params: PositionVelocityParams | None = None, tolerance_rad_s: float = 0.0) -> None:
+    def __init__(
+        self, *, params: PositionVelocityParams | None = None, tolerance_rad_s: float = fr3.LIMIT_EPS
+    ) -> None:
         """Args:
-        params: curve parameters; read from franky-sim's FR3 URDF when None.
+        params: curve parameters; the datasheet's (`PositionVelocityParams.datasheet`) when None.
         tolerance_rad_s: extra margin (rad/s, >= 0) taken off both bounds.
 
         Raises:
-            ValueError: the URDF lacks a parameter, or tolerance_rad_s < 0.
+            ValueError: tolerance_rad_s < 0 or not finite.
         """
-        if not tolerance_rad_s >= 0.0:
+        if not (np.isfinite(tolerance_rad_s) and tolerance_rad_s >= 0.0):
             raise ValueError(f"PositionVelocityLimit: tolerance_rad_s must be >= 0, got {tolerance_rad_s!r}")
-        self._params = params if params is not None else PositionVelocityParams.from_urdf()
+        self._params = params if params is not None else PositionVelocityParams.datasheet()
         self._tolerance = float(tolerance_rad_s)
 
     @property
