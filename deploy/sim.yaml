@@ -32,16 +32,21 @@ policy:
 
 filter:
   core:
-    field_max_age_s: 0.5     # the first-version Poisson node re-solves at 10 Hz
+    field_max_age_s: 0.25    # depth at 15 Hz -> occupancy -> field at 20 Hz: ages reach ~0.15 s
     qp:
-      backend: piqp
+      backend: daqp
+    barrier:
+      enabled: false         # the robot's surface samples against the dual field (--no-filter: off)
 
 perception:
   core:
-    resolution_m: 0.04       # coarse first version (numpy); finer grids come with the Warp kernels
+    resolution_m: 0.04       # 38^3 cells over the 1.5 m cube; 2 cm fits this CPU, 1 cm wants a GPU
+    backend: warp
+    device: cpu
+  publish_rate_hz: 20.0
 
 poisson:
-  rate_hz: 10.0
+  rate_hz: 20.0
   device: cpu
   core:
     method: multigrid        # converged to 1e-4 in a few ms on this CPU for the 4 cm grid

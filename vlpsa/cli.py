@@ -120,7 +120,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     seed = args.seed if args.seed is not None else probe.sim.core.seed
     extra = [f"sim.core.seed={seed}"]
     if args.no_filter:
-        extra.append("filter.core.barriers_enabled=false")
+        extra += ["filter.core.barriers_enabled=false", "filter.core.barrier.enabled=false"]
     _load(args, extra)  # validate before creating the run folder
     run_dir = new_run_dir(Path(args.runs_dir), seed, not args.no_filter)
     stack, path, overrides = _load(args, [*extra, f"recorder.output_dir={run_dir}"])

@@ -34,7 +34,7 @@ def filter_stats(diag: filter_pb2.FilterDiagnostics | None) -> dict[str, Any]:
     """The filter's run-long figures from its latest diagnostics (every new min h is published)."""
     if diag is None:
         return {"min_h": None, "filter_ticks": 0, "barrier_ticks": 0}
-    min_h = diag.min_h_since_start if diag.barrier_ticks else None
+    min_h = diag.min_h_since_start if diag.HasField("min_h_since_start") else None
     return {"min_h": min_h, "filter_ticks": diag.ticks, "barrier_ticks": diag.barrier_ticks}
 
 

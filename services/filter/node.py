@@ -32,8 +32,8 @@ def _status_pb(diag: FilterDiagnostics) -> int:
 def diagnostics_pb(diag: FilterDiagnostics, rejected: int) -> filter_pb2.FilterDiagnostics:
     """The FilterDiagnostics message of one tick; `rejected` counts the node's rejected messages.
 
-    Values not computed on the tick are sent as 0, except the min-h fields: NaN
-    there (0 would read as "touching").
+    Values not computed on the tick are sent as 0, except the min-h fields, which
+    are left unset (0 would read as "touching"; the wire carries no NaN).
     """
 
     def num(v: float | None) -> float:
@@ -54,7 +54,6 @@ def diagnostics_pb(diag: FilterDiagnostics, rejected: int) -> filter_pb2.FilterD
         field_age_s=num(diag.field_age_s),
         rejected_messages=rejected,
         barrier_update_ms=num(diag.barrier_update_ms),
-        barrier_min_h=float(diag.barrier_min_h),
         barrier_rows_used=diag.barrier_rows_used,
         active_rows=diag.active_rows,
         intervention_norm=num(diag.intervention_norm),
@@ -63,6 +62,8 @@ def diagnostics_pb(diag: FilterDiagnostics, rejected: int) -> filter_pb2.FilterD
     for name, arr in (("nominal_velocity", diag.qd_nominal), ("command_velocity", diag.qd_cmd)):
         getattr(msg, name).extend(np.nan_to_num(arr).tolist())
     msg.desired_position.extend(np.nan_to_num(diag.desired_position).tolist())
+    if math.isfinite(diag.barrier_min_h):
+        msg.barrier_min_h = float(diag.barrier_min_h)
     for group, min_h in diag.barrier_min_h_per_group.items():
         msg.min_h_per_group.add(name=group, min_h=float(min_h))
     for block, rows in diag.active_blocks.items():
@@ -202,7 +203,8 @@ class FilterService:
             rejected = sum(v for k, v in self.node.counters.items() if k.startswith("rejected/"))
             msg_out = diagnostics_pb(diag, rejected)
             msg_out.ticks, msg_out.barrier_ticks = self.ticks, self.barrier_ticks
-            msg_out.min_h_since_start = self.min_h_since_start if self.barrier_ticks else math.nan
+            if self.barrier_ticks:
+                msg_out.min_h_since_start = self.min_h_since_start
             self.node.publish(topics.FILTER_DIAGNOSTICS, msg_out)
 
 

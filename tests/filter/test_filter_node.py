@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -14,12 +12,16 @@ from services.filter.node import diagnostics_pb
 from services.filter.safety_filter import FilterDiagnostics, FilterStatus, SafetyFilter
 from vlpsa import fr3
 from vlpsa.kinematics import FR3Kinematics
+from vlpsa.runtime import codec, topics
 from vlpsa.types import ActionChunk
 from vlpsa.v1 import filter_pb2
 
 
 def _roundtrip(msg: filter_pb2.FilterDiagnostics) -> filter_pb2.FilterDiagnostics:
-    return filter_pb2.FilterDiagnostics.FromString(msg.SerializeToString())
+    """Through the bus codec, which rejects any non-finite value."""
+    return codec.decode(
+        topics.FILTER_DIAGNOSTICS, msg.SerializeToString(), topics.FILTER_DIAGNOSTICS.encoding
+    )
 
 
 @pytest.mark.parametrize("status", list(FilterStatus))
@@ -35,7 +37,7 @@ def test_every_status_has_a_wire_value(status: FilterStatus) -> None:
     )
     msg = _roundtrip(diagnostics_pb(diag, rejected=0))
     assert filter_pb2.FilterDiagnostics.Status.Name(msg.status) == f"STATUS_{status.name}"
-    assert math.isnan(msg.barrier_min_h)  # not computed: NaN, never a misleading 0
+    assert not msg.HasField("barrier_min_h")  # not computed: unset, never a misleading 0
     assert msg.intervention_norm == 0.0 and len(msg.min_h_per_group) == 0
 
 
