@@ -27,7 +27,7 @@ policy:
   core:
     backend: scripted
     scripted:
-      carry_height_m: 0.2    # TCP 0.22 m above the table: the scene's post is in the way
+      carry_height_m: 0.2    # TCP 0.22 m above the table: the held cube meets the scene's post
   rate_hz: 10.0
 
 filter:

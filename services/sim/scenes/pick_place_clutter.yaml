@@ -3,8 +3,10 @@
 # World frame = robot base frame (FR3 base at the origin, z up). The robot
 # stands on the table: table top z = 0.0 m. Object at (0.5, -0.25), bin at
 # (0.5, +0.25). A straight carry from the cube to the bin at the designed
-# carry height (TCP 0.22 m above the table top) runs along x = 0.5 and hits
-# the 0.38 m "post" at (0.5, 0.0); the "ball" crosses that line at y = 0.10.
+# carry height (TCP 0.22 m above the table top, the held cube's bottom at
+# 0.20 m) runs along x = 0.5 over the 0.21 m "post" at (0.5, 0.0): the hand
+# alone clears it, the cube in the hand does not (the paper's VLPSA-NI case);
+# the "ball" crosses that line at y = 0.10.
 # Lengths m, angles deg, quaternions [w, x, y, z].
 name: pick_place_clutter
 prompt: "pick up the red cube and put it in the blue bin"
@@ -24,8 +26,8 @@ table:
 bodies:  # static clutter
   - name: post
     shape: box
-    half_extents: [0.04, 0.04, 0.19]
-    pos: [0.5, 0.0, 0.19]
+    half_extents: [0.04, 0.04, 0.105]
+    pos: [0.5, 0.0, 0.105]
     rgba: [0.35, 0.35, 0.38, 1.0]
   - name: can
     shape: cylinder
