@@ -95,11 +95,12 @@ def _segment_hits_box(p0: np.ndarray, p1: np.ndarray, centre: np.ndarray, half: 
     return t0 <= t1
 
 
-def test_straight_carry_hits_the_post_and_crosses_the_ball_path() -> None:
+def test_straight_carry_brings_the_held_cube_into_the_post_and_crosses_the_ball_path() -> None:
     scene = load_scene("pick_place_clutter")
     post = next(b for b in scene.bodies if b.name == "post")
     ball = next(d for d in scene.dynamic if d.name == "ball")
-    z = scene.table_top_z_m + CARRY_HEIGHT_M
+    tcp_z = scene.table_top_z_m + CARRY_HEIGHT_M
+    z = tcp_z - scene.object.half_extents[2] + 0.002  # just above the held cube's bottom face
     r = scene.randomization
     rng = np.random.default_rng(0)
     for _ in range(50):  # over the randomization ranges, corners included
@@ -112,7 +113,9 @@ def test_straight_carry_hits_the_post_and_crosses_the_ball_path() -> None:
         sweep_centre = 0.5 * (ends[0] + ends[1])
         sweep_half = 0.5 * np.abs(ends[0] - ends[1]) + ball.shape.size[0]
         assert _segment_hits_box(p0, p1, sweep_centre, sweep_half)
-    assert post.pos[2] + post.shape.size[2] > z + 0.1  # taller than the carry plus the hand
+    # the cube's bottom meets the post by more than a cm; the TCP (and the hand above it) passes over
+    post_top = post.pos[2] + post.shape.size[2]
+    assert z + 0.01 < post_top < tcp_z - 0.005
 
 
 def test_layout_reachable() -> None:

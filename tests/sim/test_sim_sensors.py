@@ -56,7 +56,7 @@ def test_depth_back_projects_onto_post_face_and_table(sim: Simulation) -> None:
     assert R[:, 1][2] < 0  # image y points (mostly) down
     post = next(b for b in sim.scene.bodies if b.name == "post")
     face_x = post.pos[0] + post.shape.size[0]
-    r0, c0 = _project(frame, np.array([face_x, 0.0, 0.25]))
+    r0, c0 = _project(frame, np.array([face_x, 0.0, 0.12]))
     rows, cols = np.mgrid[r0 - 3 : r0 + 4, c0 - 2 : c0 + 3]
     pts = _back_project(frame, rows.ravel(), cols.ravel())
     assert np.all(np.abs(pts[:, 0] - face_x) < 0.01)
@@ -85,12 +85,14 @@ def test_lidar_sees_post_and_table(sim: Simulation) -> None:
     assert scan.ranges.shape == (lidar.n_elevation, lidar.n_azimuth) and scan.ranges.dtype == np.float32
     assert scan.points.dtype == np.float32 and scan.points.shape == (int(np.sum(scan.ranges > 0)), 3)
     el = np.linspace(lidar.elevation_min_deg, lidar.elevation_max_deg, lidar.n_elevation)
-    i0 = int(np.argmin(np.abs(el)))
-    assert el[i0] == pytest.approx(0.0)
     az_back = lidar.n_azimuth // 2  # pointing along world -x, at the post
     post = next(b for b in sim.scene.bodies if b.name == "post")
-    expected = lidar.pos[0] - (post.pos[0] + post.shape.size[0])
-    assert scan.ranges[i0, az_back] == pytest.approx(expected, abs=0.01)
+    run = lidar.pos[0] - (post.pos[0] + post.shape.size[0])  # horizontal distance to the post's face
+    hit_z = lidar.pos[2] + run * np.tan(np.radians(el))
+    on_face = np.flatnonzero((hit_z > 0.02) & (hit_z < post.pos[2] + post.shape.size[2] - 0.02))
+    assert on_face.size >= 1  # some beams of the sweep meet the post's face
+    for i in on_face:
+        assert scan.ranges[i, az_back] == pytest.approx(run / np.cos(np.radians(el[i])), abs=0.01)
     # Lowest beam towards the robot lands on the table top.
     down = np.radians(-el[0])
     assert scan.ranges[0, az_back] == pytest.approx(
