@@ -56,7 +56,7 @@ class OccupancyConfig:
             footprint must lie for the cell to be cleared.
         max_footprint_px: a cell whose footprint spans more pixels (or beams) than this
             along an axis is not cleared (it is too close to the sensor to judge).
-        backend: "warp" (kernels.py, compiled; the default) or "numpy" (the reference
+        backend: "warp" (perception/kernels, compiled; the default) or "numpy" (the reference
             the kernels are tested against, about 8x slower on the CPU), see
             services.perception.backends.
         device: "cpu" or "cuda" for the warp backend (numpy is always on the CPU).

@@ -22,7 +22,8 @@ import math
 
 import numpy as np
 
-from services.perception.projection import camera_free, lidar_free
+from services.perception.grid_cells import cell_centres
+from services.perception.projection import SeeThroughTest, sees_through
 from services.perception.sensor_frames import DepthFrame, LidarFrame
 
 
@@ -60,9 +61,7 @@ class HeldObjectVolume:
         counts = np.maximum(1, np.ceil((hi - lo) / self.voxel_m - 1e-6).astype(int))
         self.shape: tuple[int, int, int] = (int(counts[0]), int(counts[1]), int(counts[2]))
         start = 0.5 * (lo + hi) - 0.5 * self.voxel_m * counts  # centred on the box, covering it
-        axes = [start[a] + self.voxel_m * (np.arange(counts[a]) + 0.5) for a in range(3)]
-        grid = np.meshgrid(*axes, indexing="ij")
-        self.centres_hand = np.stack([g.ravel() for g in grid], axis=1)
+        self.centres_hand = cell_centres(start, self.voxel_m, self.shape).reshape(-1, 3)
         self._free_counts = np.zeros(len(self.centres_hand), dtype=np.int32)
 
     @classmethod
@@ -90,38 +89,16 @@ class HeldObjectVolume:
         T = np.asarray(world_T_hand, dtype=float)
         return self.centres_hand @ T[:3, :3].T + T[:3, 3]
 
-    def _record(self, free: np.ndarray) -> int:
+    def carve(self, frame: DepthFrame | LidarFrame, world_T_hand: np.ndarray) -> int:
+        """Count a see-through for every cube the frame sees through; returns the cubes newly carved."""
+        half = self.cover_radius_m
+        test = SeeThroughTest(
+            margin_m=half + self.carve_margin_m, radius_m=half, max_px=self.max_footprint_px
+        )
+        free = sees_through(self._world(world_T_hand), frame, test)
         before = np.count_nonzero(self.kept)
         self._free_counts[free] += 1
         return int(before - np.count_nonzero(self.kept))
-
-    def carve_depth(self, frame: DepthFrame, world_T_hand: np.ndarray) -> int:
-        """Count a see-through for every cube the image sees through; returns the cubes newly carved."""
-        half = self.cover_radius_m
-        free = camera_free(
-            self._world(world_T_hand),
-            frame.clearing_depth,
-            frame.K,
-            frame.world_T_camera,
-            margin_m=half + self.carve_margin_m,
-            radius_m=half,
-            max_px=self.max_footprint_px,
-        )
-        return self._record(free)
-
-    def carve_lidar(self, frame: LidarFrame, world_T_hand: np.ndarray) -> int:
-        """As `carve_depth`, for a LiDAR sweep."""
-        half = self.cover_radius_m
-        free = lidar_free(
-            self._world(world_T_hand),
-            frame.clearing_ranges,
-            frame.layout,
-            frame.world_T_sensor,
-            margin_m=half + self.carve_margin_m,
-            radius_m=half,
-            max_px=self.max_footprint_px,
-        )
-        return self._record(free)
 
     def boundary_points_hand(self) -> np.ndarray:
         """(B, 3) m, centres of the kept cubes with a carved or outside face neighbour (hand frame)."""

@@ -231,13 +231,11 @@ class LiveMap:
                 radius_m=r_e,
                 range_semi_axis_m=r_e + self.self_filter.camera_range_margin_m,
             )
-        carved = 0
         if isinstance(frame, DepthFrame):
             stats = self.map.integrate_depth(frame, exclusion)
-            if self.held is not None and q is not None:
-                carved = self.held.carve_depth(frame, self.hand_pose(q))
         else:
             stats = self.map.integrate_lidar(frame, exclusion)
-            if self.held is not None and q is not None:
-                carved = self.held.carve_lidar(frame, self.hand_pose(q))
+        carved = 0
+        if self.held is not None and q is not None:
+            carved = self.held.carve(frame, self.hand_pose(q))
         return FrameReport(**base, accepted=True, stats=stats, carved=carved)

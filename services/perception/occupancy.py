@@ -7,12 +7,18 @@ import logging
 import numpy as np
 
 from services.perception.backends import Exclusion, GridBackend, ScanStats, make_backend
-from services.perception.backends.numpy_backend import hit_cells
 from services.perception.config import OccupancyConfig
+from services.perception.grid_cells import cell_centres, hit_cells
 from services.perception.sensor_frames import DepthFrame, LidarFrame
 from vlpsa.types import GridLevel
 
 logger = logging.getLogger(__name__)
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    view = array.view()
+    view.flags.writeable = False
+    return view
 
 
 class OccupancyMap:
@@ -48,16 +54,12 @@ class OccupancyMap:
     @property
     def log_odds(self) -> np.ndarray:
         """(nx, ny, nz) float32 log-odds, read-only."""
-        view = self._backend.read()[0].view()
-        view.flags.writeable = False
-        return view
+        return _read_only(self._backend.read()[0])
 
     @property
     def keep_free(self) -> np.ndarray:
         """(nx, ny, nz) bool, the cells that take no hits, read-only."""
-        view = self._backend.read()[1].view()
-        view.flags.writeable = False
-        return view
+        return _read_only(self._backend.read()[1])
 
     @property
     def last_stamp_s(self) -> float | None:
@@ -80,11 +82,7 @@ class OccupancyMap:
 
     def cell_centres(self) -> np.ndarray:
         """(nx, ny, nz, 3) m, the world position of every cell centre."""
-        axes = [
-            self._min_corner[a] + self._config.resolution_m * (np.arange(n) + 0.5)
-            for a, n in enumerate(self.shape)
-        ]
-        return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+        return cell_centres(self._min_corner, self._config.resolution_m, self.shape)
 
     def integrate_depth(self, frame: DepthFrame, exclusion: Exclusion | None = None) -> ScanStats:
         """Hits from the image's valid, non-excluded pixels; misses where it sees through."""

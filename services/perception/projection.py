@@ -9,7 +9,7 @@ and every pixel (beam) in it reports a valid surface more than `margin` beyond
 p: z-depth > z + margin for cameras, range > |p| + margin for LiDARs. This
 stands in for a ray through the cell (paper: forward projection instead of
 ray tracing). Invalid pixels carry 0 and so block. The Warp kernels
-(services/perception/kernels.py) compute the same footprints and tests.
+(services/perception/kernels/projection.py) compute the same footprints and tests.
 
 Footprints. Camera: columns ceil(u - ru) .. floor(u + ru) with ru = rho fx / z
 (rows alike), widened to hold round(u) when rho projects below a pixel.
@@ -22,10 +22,11 @@ asin(sin a / cos el) of p's (all of them when the cone holds a pole).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
-from services.perception.sensor_frames import LidarLayout
+from services.perception.sensor_frames import DepthFrame, LidarFrame, LidarLayout
 
 _FLOAT = np.float32
 
@@ -86,33 +87,41 @@ def _span(centre: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return lo, hi
 
 
-def camera_free(
-    points_world: np.ndarray,
-    clearing_depth: np.ndarray,
-    K: np.ndarray,
-    world_T_camera: np.ndarray,
-    *,
-    margin_m: float,
-    radius_m: float,
-    max_px: int,
-) -> np.ndarray:
-    """(P,) bool: the camera sees through each point (see the module docstring).
+@dataclass(frozen=True, kw_only=True)
+class SeeThroughTest:
+    """The forward-projection test of a point (module docstring).
 
-    Args:
-        points_world: (P, 3) m.
-        clearing_depth: (H, W) float32 z-depth, 0 where invalid.
-        K: (3, 3) intrinsics. world_T_camera: (4, 4) optical frame in world.
-        margin_m: epsilon_c. radius_m: footprint radius rho. max_px: footprint cap per axis.
+    Attributes:
+        margin_m: epsilon_c, how far beyond the point every surface of its footprint must lie (m).
+        radius_m: rho, the footprint radius about the point (m).
+        max_px: footprint cap per axis (pixels or beams): a wider footprint is not seen through.
     """
-    R, t = inverse_transform(world_T_camera)
-    p = np.asarray(points_world, dtype=_FLOAT) @ R.T.astype(_FLOAT) + t.astype(_FLOAT)
-    return _camera_free_sensor(p, clearing_depth, K, margin_m, radius_m, max_px)
+
+    margin_m: float
+    radius_m: float
+    max_px: int
 
 
-def _camera_free_sensor(
-    p: np.ndarray, clearing_depth: np.ndarray, K: np.ndarray, margin_m: float, radius_m: float, max_px: int
+def to_sensor(points_world: np.ndarray, world_T_sensor: np.ndarray) -> np.ndarray:
+    """(P, 3) float32 sensor-frame points of (P, 3) world points, for the pose world_T_sensor (4, 4)."""
+    R, t = inverse_transform(world_T_sensor)
+    return np.asarray(points_world, dtype=_FLOAT) @ R.T.astype(_FLOAT) + t.astype(_FLOAT)
+
+
+def sees_through(
+    points_world: np.ndarray, frame: DepthFrame | LidarFrame, test: SeeThroughTest
 ) -> np.ndarray:
-    h, w = clearing_depth.shape
+    """(P,) bool: the frame's sensor sees through each world point (P, 3) m (`camera_free` / `lidar_free`)."""
+    if isinstance(frame, DepthFrame):
+        return camera_free(points_world, frame, test)
+    return lidar_free(points_world, frame, test)
+
+
+def camera_free(points_world: np.ndarray, frame: DepthFrame, test: SeeThroughTest) -> np.ndarray:
+    """(P,) bool: the camera sees through each world point (P, 3) m, against `frame.clearing`."""
+    p = to_sensor(points_world, frame.world_T_camera)
+    h, w = frame.shape
+    K = frame.K
     fx, fy, cx, cy = (_FLOAT(v) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
     out = np.zeros(len(p), dtype=bool)
     z = p[:, 2]
@@ -120,14 +129,14 @@ def _camera_free_sensor(
     z = z[front]
     u = fx * p[front, 0] / z + cx
     v = fy * p[front, 1] / z + cy
-    c0, c1 = _span(u, _FLOAT(radius_m) * fx / z)
-    r0, r1 = _span(v, _FLOAT(radius_m) * fy / z)
+    c0, c1 = _span(u, _FLOAT(test.radius_m) * fx / z)
+    r0, r1 = _span(v, _FLOAT(test.radius_m) * fy / z)
     ok = (c0 >= 0) & (c1 <= w - 1) & (r0 >= 0) & (r1 <= h - 1)
-    ok &= (c1 - c0 < max_px) & (r1 - r0 < max_px)
+    ok &= (c1 - c0 < test.max_px) & (r1 - r0 < test.max_px)
     idx = np.nonzero(ok)[0]
-    table = WindowMin(clearing_depth, max_px)
+    table = WindowMin(frame.clearing, test.max_px)
     lowest = table.query(*(a[idx].astype(np.intp) for a in (r0, r1, c0, c1)))
-    out[front[idx]] = lowest > z[idx] + _FLOAT(margin_m)
+    out[front[idx]] = lowest > z[idx] + _FLOAT(test.margin_m)
     return out
 
 
@@ -163,62 +172,55 @@ def lidar_windows(
     return i0, i1, k0, k1
 
 
-def lidar_free(
-    points_world: np.ndarray,
-    clearing_ranges: np.ndarray,
-    layout: LidarLayout,
-    world_T_sensor: np.ndarray,
-    *,
-    margin_m: float,
-    radius_m: float,
-    max_px: int,
-) -> np.ndarray:
-    """(P,) bool: the LiDAR sees through each point (see the module docstring).
-
-    Args:
-        points_world: (P, 3) m.
-        clearing_ranges: (n_elevation, n_azimuth) float32 range, 0 where invalid.
-        layout: the beam grid. world_T_sensor: (4, 4) sensor frame in world.
-        margin_m: epsilon_c. radius_m: footprint radius rho. max_px: footprint cap per axis (beams).
-    """
-    R, t = inverse_transform(world_T_sensor)
-    p = np.asarray(points_world, dtype=_FLOAT) @ R.T.astype(_FLOAT) + t.astype(_FLOAT)
+def lidar_free(points_world: np.ndarray, frame: LidarFrame, test: SeeThroughTest) -> np.ndarray:
+    """(P,) bool: the LiDAR sees through each world point (P, 3) m, against `frame.clearing`."""
+    p = to_sensor(points_world, frame.world_T_sensor)
+    layout = frame.layout
     out = np.zeros(len(p), dtype=bool)
     rng, el, az = lidar_angles(p)
-    outside = np.nonzero(rng > _FLOAT(radius_m))[0]
+    outside = np.nonzero(rng > _FLOAT(test.radius_m))[0]
     rng, el, az = rng[outside], el[outside], az[outside]
-    half = np.arcsin(_FLOAT(radius_m) / rng)
+    half = np.arcsin(_FLOAT(test.radius_m) / rng)
     i0, i1, k0, k1 = lidar_windows(el, az, half, layout)
     n_az = layout.n_azimuth
-    cap = min(max_px, n_az)
-    ok = (i0 <= i1) & (k0 <= k1) & (i1 - i0 < max_px) & (k1 - k0 < cap)
+    cap = min(test.max_px, n_az)
+    ok = (i0 <= i1) & (k0 <= k1) & (i1 - i0 < test.max_px) & (k1 - k0 < cap)
     idx = np.nonzero(ok)[0]
     k_start = np.mod(k0[idx], n_az)
-    extended = np.concatenate([clearing_ranges, clearing_ranges[:, :cap]], axis=1)
-    table = WindowMin(extended, max_px)
+    table = WindowMin(wrapped_columns(frame.clearing, cap), test.max_px)
     lowest = table.query(
         i0[idx].astype(np.intp),
         i1[idx].astype(np.intp),
         k_start.astype(np.intp),
         (k_start + (k1[idx] - k0[idx])).astype(np.intp),
     )
-    out[outside[idx]] = lowest > rng[idx] + _FLOAT(margin_m)
+    out[outside[idx]] = lowest > rng[idx] + _FLOAT(test.margin_m)
     return out
 
 
-def back_project(
-    depth: np.ndarray, K: np.ndarray, world_T_camera: np.ndarray, mask: np.ndarray
-) -> np.ndarray:
+def wrapped_columns(image: np.ndarray, pad: int) -> np.ndarray:
+    """(rows, columns + pad): a range image with its first `pad` azimuth columns repeated after the last."""
+    return np.concatenate([image, image[:, :pad]], axis=1)
+
+
+def return_points(frame: DepthFrame | LidarFrame, mask: np.ndarray) -> np.ndarray:
+    """(M, 3) world points of the frame's returns where mask (rows, columns) is set, in row-major order."""
+    if isinstance(frame, DepthFrame):
+        return back_project(frame, mask)
+    return lidar_points(frame, mask)
+
+
+def back_project(frame: DepthFrame, mask: np.ndarray) -> np.ndarray:
     """(M, 3) world points of the pixels where mask (H, W) is set, in row-major order."""
     v, u = np.nonzero(mask)
-    z = depth[v, u].astype(float)
+    z = frame.depth[v, u].astype(float)
+    K, T = frame.K, frame.world_T_camera
     cam = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=-1)
-    return cam @ world_T_camera[:3, :3].T + world_T_camera[:3, 3]
+    return cam @ T[:3, :3].T + T[:3, 3]
 
 
-def lidar_points(
-    ranges: np.ndarray, layout: LidarLayout, world_T_sensor: np.ndarray, mask: np.ndarray
-) -> np.ndarray:
+def lidar_points(frame: LidarFrame, mask: np.ndarray) -> np.ndarray:
     """(M, 3) world points of the beams where mask (n_elevation, n_azimuth) is set, in row-major order."""
-    local = layout.directions[mask] * ranges[mask].astype(float)[:, None]
-    return local @ world_T_sensor[:3, :3].T + world_T_sensor[:3, 3]
+    local = frame.layout.directions[mask] * frame.ranges[mask].astype(float)[:, None]
+    T = frame.world_T_sensor
+    return local @ T[:3, :3].T + T[:3, 3]

@@ -13,14 +13,15 @@ least |s| - radius. Candidate beams are the cone's window of
 every beam.
 
 Both regions hold the ball of `radius` about each sample, so a return within
-r_E of a sample is always discarded. The Warp kernels compute the same sets.
+r_E of a sample is always discarded. The Warp kernels
+(services/perception/kernels/self_filter.py) compute the same sets.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from services.perception.projection import inverse_transform, lidar_angles, lidar_windows
+from services.perception.projection import lidar_angles, lidar_windows, to_sensor
 from services.perception.sensor_frames import DepthFrame, LidarFrame
 
 _FLOAT = np.float32
@@ -46,8 +47,7 @@ def camera_exclusion(
     """(H, W) bool: valid returns inside a sample's ellipsoid (module docstring)."""
     h, w = frame.shape
     out = np.zeros((h, w), dtype=bool)
-    R, t = inverse_transform(frame.world_T_camera)
-    s = (np.asarray(samples_world, dtype=_FLOAT) @ R.T.astype(_FLOAT) + t.astype(_FLOAT)).astype(_FLOAT)
+    s = to_sensor(samples_world, frame.world_T_camera)
     s = s[s[:, 2] > _FLOAT(1e-6)]
     if len(s) == 0:
         return out
@@ -89,8 +89,7 @@ def lidar_exclusion(frame: LidarFrame, samples_world: np.ndarray, radius_m: floa
     """(n_elevation, n_azimuth) bool: valid returns in a sample's occlusion shadow (module docstring)."""
     layout = frame.layout
     out = np.zeros(layout.shape, dtype=bool)
-    R, t = inverse_transform(frame.world_T_sensor)
-    s = (np.asarray(samples_world, dtype=_FLOAT) @ R.T.astype(_FLOAT) + t.astype(_FLOAT)).astype(_FLOAT)
+    s = to_sensor(samples_world, frame.world_T_sensor)
     if len(s) == 0:
         return out
     r = _FLOAT(radius_m)

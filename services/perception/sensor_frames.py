@@ -27,8 +27,34 @@ def _check_stamp_and_range(owner: str, stamp_s: float, max_range_m: float) -> No
         raise ValueError(f"{owner}.max_range_m must be finite and > 0, got {max_range_m!r}")
 
 
+class ReturnImage:
+    """What a depth image and a LiDAR range image share: which returns are valid, and what clears.
+
+    A subclass holds `max_range_m` and gives its (rows, columns) float32 image of
+    returns (z-depth or range, m) as `returns`.
+    """
+
+    max_range_m: float
+
+    @property
+    def returns(self) -> np.ndarray:
+        raise NotImplementedError
+
+    @cached_property
+    def valid(self) -> np.ndarray:
+        """(rows, columns) bool: finite, > 0 and <= max_range_m."""
+        r = self.returns
+        with np.errstate(invalid="ignore"):
+            return np.isfinite(r) & (r > 0.0) & (r <= self.max_range_m)
+
+    @cached_property
+    def clearing(self) -> np.ndarray:
+        """(rows, columns) float32: the return where valid, else 0 (a pixel or beam that blocks clearing)."""
+        return np.where(self.valid, self.returns, np.float32(0.0)).astype(np.float32)
+
+
 @dataclass(frozen=True, kw_only=True, eq=False)
-class DepthFrame:
+class DepthFrame(ReturnImage):
     """A pinhole depth image.
 
     Pixel (v, u) (row, column) at depth d is the point
@@ -68,17 +94,10 @@ class DepthFrame:
     def shape(self) -> tuple[int, int]:
         return int(self.depth.shape[0]), int(self.depth.shape[1])
 
-    @cached_property
-    def valid(self) -> np.ndarray:
-        """(H, W) bool: finite, > 0 and <= max_range_m."""
-        d = self.depth
-        with np.errstate(invalid="ignore"):
-            return np.isfinite(d) & (d > 0.0) & (d <= self.max_range_m)
-
-    @cached_property
-    def clearing_depth(self) -> np.ndarray:
-        """(H, W) float32: the depth where valid, else 0 (a pixel that blocks clearing)."""
-        return np.where(self.valid, self.depth, np.float32(0.0)).astype(np.float32)
+    @property
+    def returns(self) -> np.ndarray:
+        """The depth image, (H, W)."""
+        return self.depth
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -134,7 +153,7 @@ class LidarLayout:
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
-class LidarFrame:
+class LidarFrame(ReturnImage):
     """One LiDAR sweep as a range image (all beams taken at `stamp_s`).
 
     Attributes:
@@ -162,14 +181,7 @@ class LidarFrame:
         object.__setattr__(self, "ranges", ranges)
         object.__setattr__(self, "world_T_sensor", check_transform("world_T_sensor", self.world_T_sensor))
 
-    @cached_property
-    def valid(self) -> np.ndarray:
-        """(n_elevation, n_azimuth) bool: finite, > 0 and <= max_range_m."""
-        r = self.ranges
-        with np.errstate(invalid="ignore"):
-            return np.isfinite(r) & (r > 0.0) & (r <= self.max_range_m)
-
-    @cached_property
-    def clearing_ranges(self) -> np.ndarray:
-        """(n_elevation, n_azimuth) float32: the range where valid, else 0 (blocks clearing)."""
-        return np.where(self.valid, self.ranges, np.float32(0.0)).astype(np.float32)
+    @property
+    def returns(self) -> np.ndarray:
+        """The range image, (n_elevation, n_azimuth)."""
+        return self.ranges

@@ -21,19 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.filter.trajectory import quat_wxyz_to_rotation
 from services.perception.config import OccupancyConfig, TargetClearingConfig
 from vlpsa.types import Pose, TaskSpec
-
-
-def _rotation(pose: Pose) -> np.ndarray:
-    w, x, y, z = (float(v) for v in np.asarray(pose.quat_wxyz) / np.linalg.norm(pose.quat_wxyz))
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -64,20 +54,29 @@ class TargetBox:
 def target_boxes(task: TaskSpec, config: TargetClearingConfig) -> list[TargetBox]:
     """The pick box (object pose and half extents) and the place box, each grown by its margin."""
     return [
-        TargetBox(
-            name=f"pick: {task.object_name}",
-            centre=np.asarray(task.object_pose.position, dtype=float),
-            rotation=_rotation(task.object_pose),
-            half_extents=np.asarray(task.object_half_extents, dtype=float) + config.pick_margin_m,
+        _grown_box(
+            f"pick: {task.object_name}", task.object_pose, task.object_half_extents, config.pick_margin_m
         ),
-        TargetBox(
-            name=f"place: {task.place_name}",
-            centre=np.asarray(task.place_pose.position, dtype=float),
-            rotation=_rotation(task.place_pose),
-            half_extents=np.asarray(task.place_half_extents, dtype=float) + config.place_margin_m,
+        _grown_box(
+            f"place: {task.place_name}",
+            task.place_pose,
+            task.place_half_extents,
+            config.place_margin_m,
             touching=False,
         ),
     ]
+
+
+def _grown_box(
+    name: str, pose: Pose, half_extents: np.ndarray, margin_m: float, *, touching: bool = True
+) -> TargetBox:
+    return TargetBox(
+        name=name,
+        centre=np.asarray(pose.position, dtype=float),
+        rotation=quat_wxyz_to_rotation(pose.quat_wxyz),
+        half_extents=np.asarray(half_extents, dtype=float) + margin_m,
+        touching=touching,
+    )
 
 
 def keep_free_mask(boxes: list[TargetBox], config: OccupancyConfig) -> np.ndarray:

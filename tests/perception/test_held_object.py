@@ -59,8 +59,8 @@ def test_carving_keeps_the_object_and_removes_what_is_seen_through() -> None:
     volume = _volume()
     assert volume.shape == (11, 11, 11) and volume.kept.all()  # 2 * (0.0225 + 0.03) = 10.5 cm -> 11 cubes
     views = _views()
-    assert volume.carve_depth(views[0], WORLD_T_HAND) == 0  # one see-through is not enough
-    carved = sum(volume.carve_depth(frame, WORLD_T_HAND) for frame in views[1:] + views)  # each view twice
+    assert volume.carve(views[0], WORLD_T_HAND) == 0  # one see-through is not enough
+    carved = sum(volume.carve(frame, WORLD_T_HAND) for frame in views[1:] + views)  # each view twice
     assert carved > 0.5 * volume.kept.size and volume.kept_fraction < 0.3  # measured 0.21
     offset = np.abs(volume.centres_hand - OBJECT_CENTRE_HAND) - OBJECT_HALF
     overlaps_object = np.all(offset <= 0.005, axis=1)

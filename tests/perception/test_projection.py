@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.perception import LidarLayout
-from services.perception.projection import WindowMin, camera_free, lidar_free, lidar_windows
+from services.perception import DepthFrame, LidarFrame, LidarLayout
+from services.perception.projection import SeeThroughTest, WindowMin, camera_free, lidar_free, lidar_windows
 
 
 def test_window_min_matches_brute_force_on_every_rectangle_size() -> None:
@@ -43,7 +43,8 @@ def test_camera_sees_through_only_footprints_inside_the_image_and_beyond_the_mar
             [0.0, 0.0, 0.01],  # footprint wider than max_px
         ]
     )
-    free = camera_free(points, depth, K, np.eye(4), margin_m=0.02, radius_m=0.005, max_px=8)
+    frame = DepthFrame(sensor="c", stamp_s=0.0, depth=depth, K=K, world_T_camera=np.eye(4), max_range_m=3.0)
+    free = camera_free(points, frame, SeeThroughTest(margin_m=0.02, radius_m=0.005, max_px=8))
     np.testing.assert_array_equal(free, [True, True, False, False, False, False, False, False])
 
 
@@ -58,6 +59,9 @@ def test_lidar_cone_holding_a_pole_spans_every_azimuth() -> None:
     assert (k0[0], k1[0]) == (0, 35)  # 1.45 + 0.2 rad > pi / 2: around the pole
     assert i1[0] == 4 and k1[1] >= 36  # the second wraps past azimuth 0 (k1 >= n)
     ranges = np.full(layout.shape, 2.0, dtype=np.float32)
+    frame = LidarFrame(
+        sensor="l", stamp_s=0.0, ranges=ranges, layout=layout, world_T_sensor=np.eye(4), max_range_m=3.0
+    )
     up = np.array([[0.001, 0.0, 0.5]])
-    assert not lidar_free(up, ranges, layout, np.eye(4), margin_m=0.02, radius_m=0.05, max_px=8)[0]
-    assert lidar_free(up, ranges, layout, np.eye(4), margin_m=0.02, radius_m=0.05, max_px=64)[0]
+    assert not lidar_free(up, frame, SeeThroughTest(margin_m=0.02, radius_m=0.05, max_px=8))[0]
+    assert lidar_free(up, frame, SeeThroughTest(margin_m=0.02, radius_m=0.05, max_px=64))[0]

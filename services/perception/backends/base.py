@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.perception.config import OccupancyConfig
+from services.perception.projection import SeeThroughTest
 from services.perception.sensor_frames import DepthFrame, LidarFrame
 
 
@@ -58,6 +59,13 @@ class ScanStats:
     def dropped(self) -> int:
         """Returns that carried no surface: invalid + no_return + beyond_range."""
         return self.invalid + self.no_return + self.beyond_range
+
+
+def clearing_test(config: OccupancyConfig) -> SeeThroughTest:
+    """The see-through test that clears a cell of the grid `config` describes."""
+    return SeeThroughTest(
+        margin_m=config.clear_margin_m, radius_m=config.cell_half_diagonal_m, max_px=config.max_footprint_px
+    )
 
 
 class GridBackend(ABC):

@@ -1,0 +1,186 @@
+"""Sensor models on a Warp device and the forward-projection test (services/perception/projection.py).
+
+`sensor_point` and `sees_through` have one overload per sensor struct
+(`Pinhole`, `Lidar`), so a kernel generic in its sensor calls them once.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+HALF_PI = wp.constant(1.5707963267948966)
+TWO_PI = wp.constant(6.283185307179586)
+# Projected coordinates beyond this (pixels or beams) are outside any sensor.
+FAR_INDEX = wp.constant(1.0e6)
+
+
+@wp.struct
+class Rigid:
+    """A rigid map between two frames: x' = rot x + trans."""
+
+    rot: wp.mat33
+    trans: wp.vec3
+
+
+@wp.struct
+class Pinhole:
+    """Intrinsics (pixels): pixel (r, c) at depth d is d ((c - cx) / fx, (r - cy) / fy, 1)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+
+@wp.struct
+class Lidar:
+    """A spinning LiDAR's beam grid: elevation el0 + i d_el, azimuth k d_az (rad).
+
+    directions: (n_el, n_az) vec3 unit beams in the sensor frame, read.
+    """
+
+    n_el: int
+    n_az: int
+    el0: float
+    d_el: float
+    d_az: float
+    directions: wp.array2d(dtype=wp.vec3)
+
+
+@wp.struct
+class SeeThrough:
+    """The see-through test: margin epsilon_c (m), footprint radius (m), footprint cap per axis."""
+
+    margin: float
+    radius: float
+    max_px: int
+
+
+@wp.func
+def apply_rigid(T: Rigid, p: wp.vec3) -> wp.vec3:
+    return T.rot @ p + T.trans
+
+
+@wp.func
+def sensor_point(sensor: Pinhole, r: int, c: int, d: float) -> wp.vec3:
+    """The optical-frame point (m) of pixel (r, c) at depth d (m)."""
+    return wp.vec3((float(c) - sensor.cx) * d / sensor.fx, (float(r) - sensor.cy) * d / sensor.fy, d)
+
+
+@wp.func
+def sensor_point(sensor: Lidar, r: int, c: int, d: float) -> wp.vec3:  # noqa: F811 (an overload)
+    """The sensor-frame point (m) of beam (r, c) at range d (m)."""
+    return sensor.directions[r, c] * d
+
+
+@wp.func
+def footprint_lo(centre: float, half: float) -> float:
+    """First index of the footprint span: min(ceil(c - h), round(c))."""
+    return wp.min(wp.ceil(centre - half), wp.floor(centre + 0.5))
+
+
+@wp.func
+def footprint_hi(centre: float, half: float) -> float:
+    """Last index of the footprint span: max(floor(c + h), round(c))."""
+    return wp.max(wp.floor(centre + half), wp.floor(centre + 0.5))
+
+
+@wp.func
+def wrap_index(k: int, n: int) -> int:
+    """k modulo n in [0, n)."""
+    return ((k % n) + n) % n
+
+
+@wp.func
+def elevation(p: wp.vec3, rng: float) -> float:
+    """Elevation (rad) of sensor-frame point p at range rng = |p| > 0."""
+    return wp.asin(wp.clamp(p[2] / rng, -1.0, 1.0))
+
+
+@wp.func
+def azimuth(p: wp.vec3) -> float:
+    """Azimuth (rad) of sensor-frame point p, in [0, 2 pi)."""
+    az = wp.atan2(p[1], p[0])
+    if az < 0.0:
+        az = az + TWO_PI
+    return az
+
+
+@wp.func
+def elevation_span(el: float, half: float, lidar: Lidar) -> tuple[float, float]:
+    """(i0, i1): elevation indices of a cone (half angle `half`) about elevation el, clipped to the beams."""
+    i0 = wp.max(wp.ceil((el - half - lidar.el0) / lidar.d_el), 0.0)
+    i1 = wp.min(wp.floor((el + half - lidar.el0) / lidar.d_el), float(lidar.n_el - 1))
+    return i0, i1
+
+
+@wp.func
+def azimuth_span(el: float, az: float, half: float, lidar: Lidar) -> tuple[float, float]:
+    """(k0, k1): azimuth indices of the cone, not wrapped; all of them when it holds a pole or the sweep."""
+    w = wp.asin(wp.clamp(wp.sin(half) / wp.max(wp.cos(el), 1.0e-6), 0.0, 1.0))
+    k0 = wp.ceil((az - w) / lidar.d_az)
+    k1 = wp.floor((az + w) / lidar.d_az)
+    if wp.abs(el) + half >= HALF_PI or k1 - k0 + 1.0 >= float(lidar.n_az):
+        k0 = 0.0
+        k1 = float(lidar.n_az - 1)
+    return k0, k1
+
+
+@wp.func
+def all_beyond(image: wp.array2d(dtype=wp.float32), r0: int, r1: int, c0: int, c1: int, limit: float) -> bool:
+    """Every value of image[r0..r1, c0..c1] (inclusive) is > limit."""
+    for r in range(r0, r1 + 1):
+        for c in range(c0, c1 + 1):
+            if image[r, c] <= limit:
+                return False
+    return True
+
+
+@wp.func
+def sees_through(
+    p: wp.vec3, clearing: wp.array2d(dtype=wp.float32), sensor: Pinhole, test: SeeThrough
+) -> bool:
+    """Every pixel of p's footprint reports a depth > p.z + margin.
+
+    p: point in the optical frame (m). clearing: (H, W) float32 clearing depth (0 where invalid), read.
+    """
+    z = p[2]
+    if z <= 1.0e-6:
+        return False
+    u = sensor.fx * p[0] / z + sensor.cx
+    v = sensor.fy * p[1] / z + sensor.cy
+    if wp.abs(u) > FAR_INDEX or wp.abs(v) > FAR_INDEX:
+        return False
+    c0 = footprint_lo(u, test.radius * sensor.fx / z)
+    c1 = footprint_hi(u, test.radius * sensor.fx / z)
+    r0 = footprint_lo(v, test.radius * sensor.fy / z)
+    r1 = footprint_hi(v, test.radius * sensor.fy / z)
+    if c0 < 0.0 or r0 < 0.0 or c1 > float(clearing.shape[1] - 1) or r1 > float(clearing.shape[0] - 1):
+        return False
+    if c1 - c0 >= float(test.max_px) or r1 - r0 >= float(test.max_px):
+        return False
+    return all_beyond(clearing, int(r0), int(r1), int(c0), int(c1), z + test.margin)
+
+
+@wp.func
+def sees_through(  # noqa: F811 (an overload)
+    p: wp.vec3, clearing: wp.array2d(dtype=wp.float32), sensor: Lidar, test: SeeThrough
+) -> bool:
+    """Every beam of p's footprint cone reports a range > |p| + margin.
+
+    p: point in the sensor frame (m). clearing: (n_el, n_az + pad) float32 clearing ranges
+    (0 where invalid), read; columns n_az.. repeat the first pad = min(max_px, n_az) azimuths.
+    """
+    rng = wp.length(p)
+    if rng <= test.radius:
+        return False
+    el = elevation(p, rng)
+    half = wp.asin(test.radius / rng)
+    i0, i1 = elevation_span(el, half, sensor)
+    if i0 > i1 or i1 - i0 >= float(test.max_px):
+        return False
+    k0, k1 = azimuth_span(el, azimuth(p), half, sensor)
+    if k0 > k1 or k1 - k0 >= float(wp.min(test.max_px, sensor.n_az)):
+        return False
+    start = wrap_index(int(k0), sensor.n_az)
+    return all_beyond(clearing, int(i0), int(i1), start, start + int(k1 - k0), rng + test.margin)
