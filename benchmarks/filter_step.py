@@ -52,13 +52,12 @@ def run(backend: str, ticks: int) -> tuple[float, float, float]:
 
 def run_barrier(ticks: int) -> None:
     """Times SafetyFilter.step with the field barrier on the bench scene, per backend."""
-    from services.filter.config import BarrierConfig
     from vlpsa.bench_filter_scene import closed_loop, filter_config, make_case, solve_scene
 
     kin = FR3Kinematics()
     case = make_case("1400", 0.02, kin, solve_scene(0.01, 0.02), configs=4)
     for backend in ("piqp", "daqp"):
-        config = filter_config(BarrierConfig(enabled=True), backend, 64)
+        config = filter_config(case.barrier.config, backend, 64)
         out = closed_loop(case, config, kin, max(1, ticks // 4))
         tick, update = out["tick"], out["barrier_update"]
         print(

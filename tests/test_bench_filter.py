@@ -34,13 +34,14 @@ def test_bench_filter_runs_and_writes_json(tmp_path: Path, capsys: pytest.Captur
         str(tmp_path),
     ]
     args += ["--configs", "1", "--ticks", "3", "--qp-ticks", "3", "--runs", "1", "--grid-spacing-m", "0.03"]
-    args += ["--json", str(out)]
+    args += ["--interpolant", "trilinear", "--json", str(out)]
     assert main(args) == 0
     text = capsys.readouterr().out
     assert "cover radius (mm)" in text and "daqp/pruned" in text and "piqp" in text
     report = json.loads(out.read_text())
     (case,) = report["cases"].values()
     assert case["n_samples"] > 0 and max(case["cover_radius_m"].values()) <= 0.06
+    assert case["interpolant"] == "trilinear"
     assert set(case["qp"]) == {"piqp/full", "piqp/pruned", "daqp/full", "daqp/pruned"}
     for row in case["qp"].values():
         assert row["median_ms"] > 0

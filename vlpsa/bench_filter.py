@@ -11,7 +11,9 @@ Reported, per sample set (about 679 and about 1400 points, 2 levels):
     of the whole pruned solve: row selection, rounds and the check of every
     row), warm-started from the previous tick's answer as in the filter.
   * tick: `SafetyFilter.step` with the field barrier on (kinematics, point
-    Jacobians, field query, rows, pruned QP), per backend.
+    Jacobians, field query, rows, pruned QP), per backend; "update" is the
+    field barrier's share (FieldBarrier.update and its row build), "rest"
+    the filter's own work.
 Medians and p99 over all ticks; other processes share this CPU, so repeat
 the run (`--runs`) and read the medians of the runs.
 """
@@ -72,7 +74,7 @@ class _QPReplay:
 
     def __call__(self, filt: Any, t: float, q: np.ndarray, qd_prev: np.ndarray, chunk: Any) -> None:
         from services.filter.constraints.base import FilterState
-        from services.filter.pruning import prunable_mask
+        from services.filter.pruning import PrunableRows, prunable_mask
         from services.filter.trajectory import DesiredTrajectory
 
         if t == 0.0:
@@ -83,16 +85,17 @@ class _QPReplay:
         clf = self._tracking.compute(position, rotation, kin.tcp_jacobian(q), desired)
         barrier = filt.field_barrier
         barrier.update(q)
-        qp = filt.build_qp(FilterState(time_s=t, q=q, qd_prev=qd_prev), clf)
+        qp = filt.build_qp(FilterState(time_s=t, q=q, qd_prev=qd_prev), clf)  # the rows the filter solved
         names = [f"{block.name}[{i}]" for i, block in enumerate(filt.barriers)]
         mask = prunable_mask(qp, names)
+        split = PrunableRows.from_mask(mask)  # once per row layout in the filter, so not timed
         self.rows.append(int(qp.h.size))
         for key, solver in self.variants.items():
             start = time.perf_counter()
             if key.endswith("/full"):
                 result = solver.solve(qp.P, qp.q, qp.G, qp.h)
             else:
-                result = solver.solve(qp, mask, self._z[key]).result
+                result = solver.solve(qp, split, self._z[key]).result
             self.times[key].append((time.perf_counter() - start) * 1e3)
             ok = result.ok and float(np.max(qp.G @ result.x - qp.h, initial=0.0)) <= 1e-6
             self.failures[key] += not ok
@@ -104,9 +107,7 @@ class _QPReplay:
 
 
 def _run_case(case: BenchCase, args: argparse.Namespace, kinematics: Any) -> dict[str, Any]:
-    from services.filter.config import BarrierConfig
-
-    barrier_config = BarrierConfig(enabled=True)
+    barrier_config = case.barrier.config
     out: dict[str, Any] = {"ticks": {}, "qp": {}}
     for backend in args.backends:
         config = filter_config(barrier_config, backend, args.prune_rows)
@@ -144,7 +145,10 @@ def _print_report(report: dict[str, Any]) -> None:
             f"{k.removeprefix('fr3_')} {v * 1e3:.2f}" for k, v in case["cover_radius_m"].items()
         )
         eps_mm = case["epsilon_m"] * 1e3
-        print(f"[{name}] N = {case['n_samples']} samples, eps {eps_mm:.1f} mm; cover radius (mm): {radii}")
+        print(
+            f"[{name}] N = {case['n_samples']} samples, eps {eps_mm:.1f} mm, rows from the "
+            f"{case['interpolant']} interpolant; cover radius (mm): {radii}"
+        )
     header = f"{'samples':<12} {'rows':>5} {'QP':<13} {'median':>7} {'p99':>7} {'unsolved':>8}  paper (PIQP)"
     print(header)
     print("-" * len(header))
@@ -172,8 +176,9 @@ def _print_report(report: dict[str, Any]) -> None:
             )
     print(
         f"paper: filter at {PAPER_FILTER_RATE_HZ} Hz with PIQP; here 1 kHz. QP 'pruned' = the whole pruned "
-        "solve (row choice, rounds, check of every row). tick: 'update' = FieldBarrier.update (kin = "
-        "joint poses + spatial Jacobian; kernel = sample points, both levels, every row), 'solve' = "
+        "solve (row choice, rounds, check of every row). tick: 'update' = the field barrier: "
+        "FieldBarrier.update and its row build (kin = joint poses + spatial Jacobian; kernel = the warp "
+        "launches: sample points, both levels, every row), 'solve' = "
         "backend time, 'rest' = the other SafetyFilter work (CLF, limits, stacking, checks); 'rows' = "
         "barrier rows in the final pruned solve; 'unsolved' = QPs this variant did not solve (brake)"
     )
@@ -204,6 +209,7 @@ def _summarise(name: str, case: BenchCase, epsilon_m: float, runs: list[dict[str
         "n_samples": case.samples.count,
         "epsilon_m": epsilon_m,
         "cover_radius_m": case.samples.cover_radius_per_link_m,
+        "interpolant": getattr(case.barrier.config, "interpolant", "trilinear"),
         "qp_rows": runs[0]["qp_rows"],
         "active_barrier_rows_median": _median_of(runs, "active_barrier_rows_median"),
         "ticks_with_active_barrier_rows": _median_of(runs, "ticks_with_active_barrier_rows"),
@@ -246,6 +252,7 @@ def main(args: argparse.Namespace) -> int:
             configs=args.configs,
             seed=args.seed,
             cache_dir=args.cache_dir,
+            interpolant=args.interpolant,
         )
         runs = [_run_case(case, args, kinematics) for _ in range(args.runs)]
         name = f"{case.samples.count} x 2"
@@ -272,6 +279,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--cache-dir", default=None, help="surface samples cache (default ~/.cache/vlpsa/samples)")
     p.add_argument("--backends", nargs="+", default=["piqp", "daqp"])
     p.add_argument("--prune-rows", type=int, default=64, help="k of the pruned solve")
+    p.add_argument(
+        "--interpolant", default=None, help="BarrierConfig.interpolant of the rows (default: the config's)"
+    )
     p.add_argument("--configs", type=int, default=6, help="arm configurations near the clutter")
     p.add_argument("--ticks", type=int, default=200, help="timed filter ticks per configuration")
     p.add_argument("--qp-ticks", type=int, default=100, help="ticks per configuration whose QP is re-solved")

@@ -190,7 +190,7 @@ def closed_loop(
             solve_ms.append(diag.solve_ms)
             if update is not None:
                 kin_ms.append(update.kinematics_ms)
-                query_ms.append(update.query_ms)
+                query_ms.append(update.query_ms + (getattr(update, "rows_ms", None) or 0.0))
             ok += diag.status is FilterStatus.OK
             rows_used += diag.barrier_rows_used
             if on_tick is not None:
@@ -219,8 +219,13 @@ def make_case(
     configs: int = 6,
     seed: int = 0,
     cache_dir: str | None = None,
+    interpolant: str | None = None,
 ) -> BenchCase:
-    """A sample set of cover radius `epsilon_m` on the scene, with `configs` near-clutter motions."""
+    """A sample set of cover radius `epsilon_m` on the scene, with `configs` near-clutter motions.
+
+    `interpolant` picks `BarrierConfig.interpolant` (its default when None); the
+    case's barrier config (`case.barrier.config`) is the one to run the filter with.
+    """
     from services.filter.config import BarrierConfig, SurfaceSamplesConfig
     from services.filter.field_barrier import FieldBarrier
     from services.filter.surface_samples import SurfaceSampleSet
@@ -230,7 +235,9 @@ def make_case(
         epsilon_m=epsilon_m, dense_radius_m=dense_radius_m, cache_dir=cache_dir
     )
     samples = SurfaceSampleSet.from_config(samples_config, kinematics)
-    barrier = FieldBarrier(BarrierConfig(enabled=True, samples=samples_config), samples=samples)
+    options = {} if interpolant is None else {"interpolant": interpolant}
+    barrier_config = BarrierConfig(enabled=True, samples=samples_config, **options)
+    barrier = FieldBarrier(barrier_config, samples=samples)
     barrier.set_field(scene.levels)
     query = DualQuery(*scene.levels)
     starts = near_configurations(samples, query, configs, seed=seed)

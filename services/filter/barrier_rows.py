@@ -1,9 +1,10 @@
-"""Host side of `barrier_kernels.barrier_rows`: buffers and a recorded launch for one field.
+"""Host side of `barrier_kernels`: buffers and two recorded launches for one field.
 
-Built once per field (`set_field`): the levels' node gradients are packed and
-the kernel's arguments fixed, so a tick writes q-dependent inputs (joint
-poses, spatial Jacobian, margin) into preallocated arrays and replays one
-launch. On the CPU the inputs and outputs are numpy views of the warp arrays.
+Built once per field (`set_field`): the levels' nodes are packed and the
+kernels' arguments fixed. `sample` (per q) writes the joint poses and replays
+`sample_points`; `rows` (per previous command) writes the spatial Jacobian
+and the command and replays `barrier_rows`. On the CPU the inputs and
+outputs are numpy views of the warp arrays.
 """
 
 from __future__ import annotations
@@ -15,37 +16,80 @@ import numpy as np
 import warp as wp
 
 from services.filter import barrier_kernels
-from services.poisson.queries import GridField, pack_level
+from services.poisson.queries import DEFAULT_INTERPOLANT, GridField, pack_level
 
 N_POSES = 8  # the base and the seven joint frames
 
 
 @dataclass(frozen=True, kw_only=True)
-class BarrierRows:
-    """One run's outputs, host float64 (CPU: views of the buffers, overwritten by the next run).
+class RowScalars:
+    """The scalars of the rows (`constraints.point_barrier.discrete_barrier_rows` documents each).
+
+    Attributes:
+        alpha_per_s: class-K gain (1/s).
+        dt_s: control period (s), > 0.
+        margin: stale + clearance margin (field units).
+        retreat_rad_s: most joint speed the margins may ask for along a row (rad/s).
+        braking_share: share of the acceleration limit a row counts on.
+        qdd_max: the 7 joint acceleration limits (rad/s^2).
+    """
+
+    alpha_per_s: float
+    dt_s: float
+    margin: float
+    retreat_rad_s: float
+    braking_share: float
+    qdd_max: tuple[float, ...]
+
+    def kernel_params(self) -> barrier_kernels.RowParams:
+        params = barrier_kernels.RowParams()
+        params.alpha = self.alpha_per_s
+        params.inv_dt = 1.0 / self.dt_s
+        params.margin = self.margin
+        params.retreat = self.retreat_rad_s
+        params.brake_share = self.braking_share
+        return params
+
+
+@dataclass(frozen=True, kw_only=True)
+class SampledPoints:
+    """`sample`'s outputs, host float64 (CPU: views of the buffers, overwritten by the next call).
 
     Attributes:
         points: (N, 3) world sample positions (m).
-        h: (N,) composed h minus the margin.
-        G: (L N, 8) rows on z = [qd, slack], row l N + n for level l, point n.
-        rhs: (L N,) right-hand sides.
+        level_h: (L, N) each level's h at them.
+        h: (N,) composed h minus the stale margin, every sample.
     """
 
     points: np.ndarray
+    level_h: np.ndarray
     h: np.ndarray
+
+
+@dataclass(frozen=True, kw_only=True)
+class BarrierRows:
+    """`rows`' outputs, host float64 (CPU: views of the buffers, overwritten by the next call).
+
+    Attributes:
+        G: (L M, 8) rows on z = [qd, slack], row l M + r for level l and row point r.
+        rhs: (L M,) right-hand sides.
+    """
+
     G: np.ndarray
     rhs: np.ndarray
 
 
 class BarrierRowKernel:
-    """The rows of one (1- or 2-level) field for a sample layout, one recorded launch per `run`."""
+    """The rows of one (1- or 2-level) field for a sample layout."""
 
-    def __init__(self, levels: Sequence[GridField]) -> None:
+    def __init__(self, levels: Sequence[GridField], interpolant: str = DEFAULT_INTERPOLANT) -> None:
         """Args:
         levels: 1 (coarse) or 2 (coarse, fine) GridFields on one device.
+        interpolant: h and grad h of the rows (services.poisson.queries.INTERPOLANTS).
 
         Raises:
-            ValueError: not 1 or 2 levels, levels on different devices, or a level below 2 nodes a side.
+            ValueError: not 1 or 2 levels, levels on different devices, a level below 2 nodes a
+                side, or an unknown interpolant.
         """
         levels = tuple(levels)
         if len(levels) not in (1, 2):
@@ -53,14 +97,20 @@ class BarrierRowKernel:
         self._device = levels[0].device
         if any(level.device != self._device for level in levels):
             raise ValueError(f"BarrierRowKernel: levels on {[level.device for level in levels]}")
-        self._packed = [pack_level(level) for level in levels]
+        self._packed = [pack_level(level, interpolant) for level in levels]
         self._on_host = wp.get_device(self._device).is_cpu
-        self._poses = wp.zeros(N_POSES, dtype=wp.mat44d, device=self._device)
-        self._v0 = wp.zeros(N_POSES - 1, dtype=wp.vec3d, device=self._device)
-        self._w = wp.zeros(N_POSES - 1, dtype=wp.vec3d, device=self._device)
+        device = self._device
+        self._poses = wp.zeros(N_POSES, dtype=wp.mat44d, device=device)
+        self._v0 = wp.zeros(N_POSES - 1, dtype=wp.vec3d, device=device)
+        self._w = wp.zeros(N_POSES - 1, dtype=wp.vec3d, device=device)
+        self._qd_prev = wp.zeros(N_POSES - 1, dtype=wp.float64, device=device)
+        self._qdd_max = wp.zeros(N_POSES - 1, dtype=wp.float64, device=device)
         self._n = -1
-        self._args: dict[str, float] = {}
-        self._launch: wp.Launch | None = None
+        self._n_rows = 0
+        self._scalars: RowScalars | None = None
+        self._stale: float | None = None
+        self._sample_launch: wp.Launch | None = None
+        self._rows_launch: wp.Launch | None = None
 
     @property
     def n_levels(self) -> int:
@@ -71,8 +121,15 @@ class BarrierRowKernel:
         """N of the current layout (-1 before `set_samples`)."""
         return self._n
 
+    @property
+    def n_row_points(self) -> int:
+        """M, the points with rows (those not on the fixed base)."""
+        return self._n_rows
+
     def set_samples(self, local: np.ndarray, joint: np.ndarray) -> None:
         """The sample layout: points (N, 3) m in the frames of their joints (N,) int in 0..7.
+
+        Points on joint 0 (the fixed base) get no rows: no command moves them.
 
         Raises:
             ValueError: shapes disagree or a joint index is out of range.
@@ -83,75 +140,110 @@ class BarrierRowKernel:
             raise ValueError(f"BarrierRowKernel.set_samples: local {local.shape} and joint {joint.shape}")
         if joint.size and (joint.min() < 0 or joint.max() >= N_POSES):
             raise ValueError(f"BarrierRowKernel.set_samples: joint indices must be in 0..{N_POSES - 1}")
+        row_points = np.flatnonzero(joint > 0).astype(np.int32)
         n, device = local.shape[0], self._device
-        if n != self._n:
-            self._allocate(n)
+        if n != self._n or row_points.size != self._n_rows:
+            self._allocate(n, row_points.size)
         self._local.assign(wp.array(local, dtype=wp.vec3d, device=device))
         self._joint.assign(wp.array(joint.astype(np.int32), dtype=wp.int32, device=device))
+        self._row_points.assign(wp.array(row_points, dtype=wp.int32, device=device))
 
-    def _allocate(self, n: int) -> None:
-        device, rows = self._device, self.n_levels * n
+    def _allocate(self, n: int, n_rows: int) -> None:
+        device, levels = self._device, self.n_levels
         self._local = wp.zeros(n, dtype=wp.vec3d, device=device)
         self._joint = wp.zeros(n, dtype=wp.int32, device=device)
+        self._row_points = wp.zeros(n_rows, dtype=wp.int32, device=device)
         self._points = wp.zeros(n, dtype=wp.vec3d, device=device)
+        self._level_h = wp.zeros((levels, n), dtype=wp.float64, device=device)
         self._h = wp.zeros(n, dtype=wp.float64, device=device)
-        self._G = wp.zeros((rows, 8), dtype=wp.float64, device=device)
-        self._rhs = wp.zeros(rows, dtype=wp.float64, device=device)
-        fine = self._packed[
-            -1
-        ]  # a placeholder for a single level: the kernel reads it only when n_levels = 2
-        self._launch = wp.launch(
-            barrier_kernels.barrier_rows,
+        self._G = wp.zeros((levels * n_rows, 8), dtype=wp.float64, device=device)
+        self._rhs = wp.zeros(levels * n_rows, dtype=wp.float64, device=device)
+        # a placeholder for a single level: the kernels read it only when L = 2
+        tables = [
+            *self._packed[0].launch_args(),
+            *self._packed[-1].launch_args(),
+            self._packed[0].interpolant,
+        ]
+        self._sample_launch = wp.launch(
+            barrier_kernels.sample_points,
             dim=n,
+            inputs=[*tables, self._local, self._joint, self._poses, wp.float64(0.0)],
+            outputs=[self._points, self._level_h, self._h],
+            device=device,
+            record_cmd=True,
+        )
+        self._rows_launch = wp.launch(
+            barrier_kernels.barrier_rows,
+            dim=n_rows,
             inputs=[
-                *self._packed[0].launch_args(),
-                *fine.launch_args(),
-                self._local,
+                *tables,
+                self._points,
+                self._level_h,
                 self._joint,
-                self._poses,
+                self._row_points,
                 self._v0,
                 self._w,
-                wp.float64(1.0),
-                wp.float64(0.0),
-                self.n_levels,
+                self._qd_prev,
+                self._qdd_max,
+                wp.float64(1.0e-3),
+                barrier_kernels.RowParams(),
             ],
-            outputs=[self._points, self._h, self._G, self._rhs],
+            outputs=[self._G, self._rhs],
             device=device,
             record_cmd=True,
         )
         if self._on_host:
-            self._host_inputs = (self._poses.numpy(), self._v0.numpy(), self._w.numpy())
-            self._host_out = BarrierRows(
-                points=self._points.numpy(), h=self._h.numpy(), G=self._G.numpy(), rhs=self._rhs.numpy()
+            self._host_in = (self._poses.numpy(), self._v0.numpy(), self._w.numpy(), self._qd_prev.numpy())
+            self._host_sampled = SampledPoints(
+                points=self._points.numpy(), level_h=self._level_h.numpy(), h=self._h.numpy()
             )
-        self._n = n
-        self._args = {}
+            self._host_rows = BarrierRows(G=self._G.numpy(), rhs=self._rhs.numpy())
+        self._n, self._n_rows = n, n_rows
+        self._scalars, self._stale = None, None
 
-    def run(self, poses: np.ndarray, spatial: np.ndarray, alpha: float, margin: float) -> BarrierRows:
-        """The rows for joint poses (8, 4, 4) (world; 0 = base) and the spatial Jacobian (6, 7) at q.
+    def sample(self, poses: np.ndarray, stale_margin: float) -> SampledPoints:
+        """World points and field values for joint poses (8, 4, 4) (world; 0 = base).
 
         Raises:
             RuntimeError: `set_samples` was never called.
         """
-        if self._launch is None:
-            raise RuntimeError("BarrierRowKernel.run before set_samples")
-        if self._args.get("alpha") != alpha:
-            self._launch.set_param_by_name("alpha", wp.float64(alpha))
-            self._args["alpha"] = alpha
-        if self._args.get("margin") != margin:
-            self._launch.set_param_by_name("margin", wp.float64(margin))
-            self._args["margin"] = margin
+        if self._sample_launch is None:
+            raise RuntimeError("BarrierRowKernel.sample before set_samples")
+        if self._stale != stale_margin:
+            self._sample_launch.set_param_by_name("stale_margin", wp.float64(stale_margin))
+            self._stale = stale_margin
         if self._on_host:
-            host_poses, host_v0, host_w = self._host_inputs
-            host_poses[...] = poses
+            self._host_in[0][...] = poses
+            self._sample_launch.launch()
+            return self._host_sampled
+        self._poses.assign(wp.array(np.ascontiguousarray(poses), dtype=wp.mat44d, device=self._device))
+        self._sample_launch.launch()
+        return SampledPoints(points=self._points.numpy(), level_h=self._level_h.numpy(), h=self._h.numpy())
+
+    def rows(self, spatial: np.ndarray, qd_prev: np.ndarray, scalars: RowScalars) -> BarrierRows:
+        """The rows at the last `sample`'s points for the spatial Jacobian (6, 7) there and the
+        previous command qd_prev (7,) rad/s.
+
+        Raises:
+            RuntimeError: `sample` was never called for this layout.
+        """
+        if self._rows_launch is None:
+            raise RuntimeError("BarrierRowKernel.rows before set_samples")
+        if scalars != self._scalars:
+            self._rows_launch.set_param_by_name("dt", wp.float64(scalars.dt_s))
+            self._rows_launch.set_param_by_name("params", scalars.kernel_params())
+            self._qdd_max.assign(wp.array(np.asarray(scalars.qdd_max, dtype=np.float64), device=self._device))
+            self._scalars = scalars
+        if self._on_host:
+            _, host_v0, host_w, host_qd = self._host_in
             host_v0[...] = spatial[:3].T
             host_w[...] = spatial[3:].T
-            self._launch.launch()
-            return self._host_out
-        self._poses.assign(wp.array(np.ascontiguousarray(poses), dtype=wp.mat44d, device=self._device))
-        self._v0.assign(wp.array(np.ascontiguousarray(spatial[:3].T), dtype=wp.vec3d, device=self._device))
-        self._w.assign(wp.array(np.ascontiguousarray(spatial[3:].T), dtype=wp.vec3d, device=self._device))
-        self._launch.launch()
-        return BarrierRows(
-            points=self._points.numpy(), h=self._h.numpy(), G=self._G.numpy(), rhs=self._rhs.numpy()
-        )
+            host_qd[...] = qd_prev
+            self._rows_launch.launch()
+            return self._host_rows
+        device = self._device
+        self._v0.assign(wp.array(np.ascontiguousarray(spatial[:3].T), dtype=wp.vec3d, device=device))
+        self._w.assign(wp.array(np.ascontiguousarray(spatial[3:].T), dtype=wp.vec3d, device=device))
+        self._qd_prev.assign(wp.array(np.asarray(qd_prev, dtype=np.float64), dtype=wp.float64, device=device))
+        self._rows_launch.launch()
+        return BarrierRows(G=self._G.numpy(), rhs=self._rhs.numpy())

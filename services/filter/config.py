@@ -96,14 +96,23 @@ class JointLimitsConfig:
 class QPConfig:
     """QP backend choice.
 
+    DAQP (dual active set) is the default: the filter QP is small and dense
+    (8 variables, ~120 rows after pruning) with a handful of active rows that
+    change little from tick to tick, which an active-set method warm-started
+    from the last working set solves in a few iterations; on the 2-core bench
+    CPU (`vlpsa bench filter`, 1385 samples x 2 levels) a pruned solve takes
+    ~0.01-0.03 ms with DAQP and ~0.1-0.25 ms with PIQP (interior point, about
+    ten iterations from scratch whatever the warm start). PIQP stays selectable,
+    e.g. to cross-check a solution.
+
     Attributes:
-        backend: a name in `services.filter.qp.registry.known_backends()` ("piqp", "daqp").
+        backend: a name in `services.filter.qp.registry.known_backends()` ("daqp", "piqp").
         constraint_tol: a solution violating any row by more than this is rejected (brake).
         active_tol: a CLF, limit or barrier row with h - G z <= this at the
             solution counts as active (diagnostics only).
     """
 
-    backend: str = "piqp"
+    backend: str = "daqp"
     constraint_tol: float = 1.0e-6
     active_tol: float = 1.0e-6
 
@@ -157,6 +166,11 @@ class BarrierConfig:
     perception's self-filtering lands (issue 5), and the field would then
     freeze the arm.
 
+    The rows are the discrete-time form of the paper's condition over one
+    control period, with the margins and caps below
+    (`constraints.point_barrier.discrete_barrier_rows` states them and the
+    property they give: no sample's h falls faster than (1 - alpha dt) per tick).
+
     Attributes:
         enabled: build a FieldBarrier (surface samples + point barrier), update it
             every tick and stack its rows; requires `FilterConfig.barriers_enabled`.
@@ -174,6 +188,27 @@ class BarrierConfig:
             0.25 m/s (the fastest unmodelled approach assumed, a slow reach):
             at 0.1 s of age the margin is 6.25e-3 m^2, 2.5 cm of clearance at
             that slope. 0 disables it.
+        interpolant: h and grad h of the rows, a name in
+            services.poisson.queries.INTERPOLANTS. "tricubic" (C1, its
+            gradient the exact derivative of its h) is the one whose one-tick
+            prediction matches the h it is checked against and whose rows do
+            not jump between cells (services.poisson.queries has the figures);
+            "trilinear" and "central" are kept for comparison.
+        clearance_margin: h the rows keep in reserve (field units, m^2): a
+            sample settles at h ~ clearance_margin instead of 0, which absorbs
+            what the one-tick linear prediction misses (the interpolant's
+            curvature over the command's change, the curvature of the sample's
+            path, the arm's velocity tracking error). 1e-4 m^2 is 0.4 mm at the
+            0.25 m boundary slope.
+        retreat_rad_s: the most joint speed (rad/s, along the row's own
+            direction) the margins (stale, clearance, braking) may demand to push
+            a sample back out; beyond it a margin is capped, so a sample that can
+            hardly move (|grad h^T J| ~ 0) never makes the QP infeasible through a
+            margin. The row without margins is never relaxed by this.
+        braking_share: the share of the joint acceleration limits (vlpsa.fr3.QDD_MAX)
+            a row counts on: for its braking margin (a sample approaching at rate
+            r asks for r^2 / (2 share capacity) more clearance) and as the most
+            it may ask the command to change in one tick.
     """
 
     enabled: bool = False
@@ -181,6 +216,10 @@ class BarrierConfig:
     samples: SurfaceSamplesConfig = field(default_factory=SurfaceSamplesConfig)
     prune_rows: int | None = 64
     stale_margin_per_s: float = 0.0625
+    interpolant: str = "tricubic"
+    clearance_margin: float = 1.0e-4
+    retreat_rad_s: float = 0.05
+    braking_share: float = 0.5
 
     def __post_init__(self) -> None:
         _positive("barrier.alpha_per_s", self.alpha_per_s)
@@ -188,6 +227,14 @@ class BarrierConfig:
         _require(math.isfinite(rate) and rate >= 0.0, "barrier.stale_margin_per_s", rate, "finite and >= 0")
         if self.prune_rows is not None:
             _require(self.prune_rows >= 1, "barrier.prune_rows", self.prune_rows, ">= 1 or None")
+        known = ("tricubic", "trilinear", "central")  # services.poisson.queries.INTERPOLANTS (no warp here)
+        what = f"one of {', '.join(known)}"
+        _require(self.interpolant in known, "barrier.interpolant", self.interpolant, what)
+        for name in ("clearance_margin", "retreat_rad_s"):
+            value = getattr(self, name)
+            _require(math.isfinite(value) and value >= 0.0, f"barrier.{name}", value, "finite and >= 0")
+        share = self.braking_share
+        _require(0.0 < share <= 1.0, "barrier.braking_share", share, "in (0, 1]")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -1,24 +1,33 @@
 """Full-body barrier: the robot's surface samples against the (dual-level) Poisson safety field.
 
-Each tick `update(q, gripper_width_m)` moves the epsilon-cover of the FR3
-surface (and any held object) to q, samples the latest field at every point
-and hands the result to a `PointBarrier`, which builds the paper's CBF-QP
-rows (eq. CBF-QP), one per (level i, sample y):
+Each tick `update(q, gripper_width_m, field_age_s)` moves the epsilon-cover
+of the FR3 surface (and any held object) to q and samples the latest field
+at every point; `compute_qp_inequalities(state, dt)` then builds the rows
+for the previous command state.qd_prev, one per (level i, row sample y):
+the discrete-time form of the paper's CBF-QP condition (eq. CBF-QP)
 
-    grad h_i(y)^T J(y) qd + dh_i/dt(y) >= -alpha (h(y) + Delta_i(y)),
+    h_i(y + J qd dt) >= h_i(y) - alpha dt (h(y) + Delta_i(y) - margins),
 
-with h = max(h_c, h_f) the OR-composed field and Delta_i = h - h_i >= 0
-(zero on the level attaining the maximum). A single-level field gives the
-plain CBF condition on h = h_c. The block is a `Constraint`: SafetyFilter
-stacks its rows with the other barriers.
+linearised about the point y_p = y + J qd_prev dt the previous command leads
+to, with h = max(h_c, h_f) the OR-composed field and Delta_i = h - h_i >= 0
+(zero on the level attaining the maximum). `constraints.point_barrier`
+states the rows, their margins and caps, and the property they give: a
+sample's h falls by at most a factor (1 - alpha dt) per tick, so none
+reaches h = 0. The block is a `Constraint`: SafetyFilter stacks its rows
+with the other barriers.
+
+Samples on fr3_link0 get no rows: the base is fixed, no command moves them
+(they sit in the table's buffer at h = 0 and would only make the QP
+infeasible). They still appear in `min_h_per_group`.
 
 The field levels are `GridField`s on any warp device (the filter node puts
 them on the CPU). Per tick, one pinocchio pass gives the joint poses and the
-spatial Jacobian (`SurfaceSampleSet.joint_frames`) and one recorded kernel
-launch (`barrier_rows.BarrierRowKernel`) moves the samples, samples both
-levels and writes every row; `set_field` packs the levels for it once. The
-numpy path (`SurfaceSampleSet.motion`, `queries.sample_dual`,
-`PointBarrier.update`) is the same maths and the tests' reference.
+spatial Jacobian (`SurfaceSampleSet.joint_frames`); one recorded launch
+moves the samples and samples the levels (`update`), one more writes every
+row (`compute_qp_inequalities`, `barrier_rows.BarrierRowKernel`); `set_field`
+packs the levels once. The numpy path (`SurfaceSampleSet.motion`,
+`queries.sample_dual`, `PointBarrier.update_discrete`) is the same maths and
+the tests' reference.
 
 Staleness: `update(..., field_age_s)` lowers h by
 `BarrierConfig.stale_margin_per_s * field_age_s` in every row (and in the
@@ -34,37 +43,47 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.filter.barrier_rows import BarrierRowKernel
+from services.filter.barrier_rows import BarrierRowKernel, RowScalars
 from services.filter.config import BarrierConfig
-from services.filter.constraints.base import Constraint, FilterState, Inequality
+from services.filter.constraints.base import N_QD, N_VARS, Constraint, FilterState, Inequality
 from services.filter.constraints.point_barrier import PointBarrier
 from services.filter.surface_samples import SurfaceSampleSet
 from services.poisson.queries import GridField
+from vlpsa import fr3
 from vlpsa.kinematics import FR3Kinematics
+
+# rows that no command meets: what compute_qp_inequalities returns when the field is unusable there
+_INFEASIBLE = Inequality(G=np.zeros((1, N_VARS)), h=np.array([-1.0]))
 
 
 @dataclass(kw_only=True)
 class BarrierUpdate:
     """What one `update` did. h values are those of the rows: composed h minus the stale margin.
 
-    A plain record: `active_rows` is filled in after the solve (`FieldBarrier.record_active_rows`).
+    A plain record: `rows_ms` is filled in when the rows are built
+    (`compute_qp_inequalities`), `active_rows` after the solve
+    (`FieldBarrier.record_active_rows`).
 
     Attributes:
         n_points: N, sample points.
-        n_levels: L, field levels (rows = L * N).
-        min_h: min over the points of the composed h - stale_margin (field units).
-        min_h_per_group: the same min per sample group (`samples.group_names`:
-            links, hand, fingers, held objects).
+        n_row_points: M, the points with rows: all but those on the fixed base
+            (fr3_link0), which no command moves (rows = L * M).
+        n_levels: L, field levels.
+        min_h: min over the M row points of the composed h - stale_margin (field units).
+        min_h_per_group: the min over each sample group (`samples.group_names`:
+            links, hand, fingers, held objects; fr3_link0 too, for information).
         stale_margin: stale_margin_per_s * field_age_s subtracted from h (field units).
         field_age_s: the field age the margin was computed from (s, >= 0).
+        kinematics_ms: wall time of the joint poses + spatial Jacobian (pinocchio).
+        query_ms: wall time of the sample kernel (points, every level).
+        total_ms: wall time of the whole update.
+        rows_ms: wall time of the last row build for this update; None before one.
         active_rows: rows of this block in the final (pruned) solve, set by the
             filter through `FieldBarrier.record_active_rows`; None until then.
-        kinematics_ms: wall time of the joint poses + spatial Jacobian (pinocchio).
-        query_ms: wall time of the kernel: sample points, both levels, every row.
-        total_ms: wall time of the whole update (incl. building the rows).
     """
 
     n_points: int
+    n_row_points: int
     n_levels: int
     min_h: float
     min_h_per_group: dict[str, float]
@@ -73,6 +92,7 @@ class BarrierUpdate:
     kinematics_ms: float
     query_ms: float
     total_ms: float
+    rows_ms: float | None = None
     active_rows: int | None = None
 
 
@@ -95,7 +115,7 @@ class FieldBarrier(Constraint):
         samples: SurfaceSampleSet | None = None,
     ) -> None:
         """Args:
-        config: barrier config (alpha, sample cover, stale margin).
+        config: barrier config (alpha, sample cover, margins, interpolant).
         kinematics: FR3 kinematics in the field's (world) frame; the samples' own if None.
         samples: a prebuilt sample set (else built / loaded from `config.samples`).
         """
@@ -109,7 +129,13 @@ class FieldBarrier(Constraint):
         self._rows_kernel: BarrierRowKernel | None = None
         self._layout_version = -1
         self._groups: tuple[tuple[str, ...], np.ndarray] = ((), np.zeros(0, dtype=np.int64))
+        self._has_row = np.zeros(0, dtype=bool)
         self._gripper_width_m: float | None = None
+        self._spatial: np.ndarray | None = None
+        self._stale_margin = 0.0
+        self._update_count = 0
+        self._rows_key: tuple | None = None
+        self._rows: Inequality | None = None
         self.last_update: BarrierUpdate | None = None
 
     @property
@@ -123,6 +149,7 @@ class FieldBarrier(Constraint):
 
     @property
     def point_barrier(self) -> PointBarrier:
+        """The rows of the last build (`compute_qp_inequalities`), shape (L, M)."""
         return self._barrier
 
     @property
@@ -143,6 +170,11 @@ class FieldBarrier(Constraint):
     def n_rows(self) -> int:
         return self._barrier.n_rows
 
+    @property
+    def row_points(self) -> np.ndarray:
+        """(N,) bool: the samples that have rows (all but those on the fixed base)."""
+        return self._samples.point_joint > 0
+
     def set_field(self, levels: Sequence[GridField], gaps: Sequence[float] | None = None) -> None:
         """Store the latest field: 1 level (coarse) or 2 (coarse, fine).
 
@@ -151,8 +183,8 @@ class FieldBarrier(Constraint):
             gaps: the message's per-level gap summaries (max Delta_i); kept for
                 diagnostics only, the rows use the per-point Delta_i of the query.
 
-        Costs one kernel launch per level (its node gradients are packed for
-        the per-tick kernel): a few ms for 50^3 + 55 x 60 x 55 nodes on a CPU.
+        Costs one kernel launch per level (its nodes are packed for the
+        per-tick kernels): a few ms for 50^3 + 55 x 60 x 55 nodes on a CPU.
 
         Raises:
             ValueError: not 1 or 2 levels, gaps of another length, or levels on
@@ -164,20 +196,25 @@ class FieldBarrier(Constraint):
         gap_tuple = tuple(float(g) for g in gaps) if gaps is not None else (0.0,) * len(levels)
         if len(gap_tuple) != len(levels):
             raise ValueError(f"FieldBarrier.set_field: {len(gap_tuple)} gaps for {len(levels)} levels")
-        kernel = BarrierRowKernel(levels)
+        kernel = BarrierRowKernel(levels, self._config.interpolant)
         self._levels, self._level_gaps, self._rows_kernel = levels, gap_tuple, kernel
         self._layout_version = -1
+        self._forget_rows()
 
     def clear_field(self) -> None:
         """Forget the field and the rows (the block is inactive again)."""
         self._levels, self._level_gaps, self._rows_kernel = (), (), None
-        self._barrier.clear()
+        self._forget_rows()
         self.last_update = None
+
+    def _forget_rows(self) -> None:
+        self._barrier.clear()
+        self._spatial, self._rows_key, self._rows = None, None, None
 
     def update(
         self, q: np.ndarray, gripper_width_m: float | None = None, field_age_s: float = 0.0
     ) -> BarrierUpdate | None:
-        """Rebuild the rows at q (7,) rad; None (and no rows) without a field.
+        """Move the samples to q (7,) rad and sample the field there; None without a field.
 
         Args:
             q: joint positions, rad.
@@ -188,11 +225,12 @@ class FieldBarrier(Constraint):
 
         Raises:
             ValueError: q of the wrong shape, a non-finite age, or non-finite
-                field values at the samples (the rows are then left as they were).
+                field values at the samples (the rows are then dropped until the
+                next good update).
         """
         kernel = self._rows_kernel
         if kernel is None:
-            self._barrier.clear()
+            self._forget_rows()
             self.last_update = None
             return None
         age = float(field_age_s)
@@ -210,18 +248,25 @@ class FieldBarrier(Constraint):
             kernel.set_samples(samples.local_points, samples.point_joint)
             self._layout_version = samples.layout_version
             self._groups = (samples.group_names, samples.group_starts)
+            self._has_row = samples.point_joint > 0
         kin_done = time.perf_counter()
-        out = kernel.run(poses, spatial, self._barrier.alpha_per_s, margin)
+        sampled = kernel.sample(poses, margin)
         query_done = time.perf_counter()
-        self._barrier.set_rows(out.G.copy(), out.rhs.copy(), (kernel.n_levels, kernel.n_points))
-        h = out.h
+        self._forget_rows()
+        h = sampled.h
+        if not np.all(np.isfinite(sampled.level_h)):
+            raise ValueError("FieldBarrier.update: the field has non-finite values at the samples")
+        self._spatial, self._stale_margin = spatial, margin
+        self._update_count += 1
         names, starts = self._groups
         per_group = np.minimum.reduceat(h, starts) if h.size else np.zeros(0)
+        rows_h = h[self._has_row]
         end = time.perf_counter()
         self.last_update = BarrierUpdate(
             n_points=int(h.shape[0]),
+            n_row_points=kernel.n_row_points,
             n_levels=kernel.n_levels,
-            min_h=float(h.min()) if h.size else math.nan,
+            min_h=float(rows_h.min()) if rows_h.size else math.nan,
             min_h_per_group=dict(zip(names, per_group.tolist(), strict=True)),
             stale_margin=margin,
             field_age_s=age,
@@ -237,8 +282,52 @@ class FieldBarrier(Constraint):
             self.last_update.active_rows = int(count)
         return self.last_update
 
+    def row_scalars(self, dt_s: float) -> RowScalars:
+        """The rows' scalars for control period dt_s (s) and the last update's stale margin."""
+        config = self._config
+        return RowScalars(
+            alpha_per_s=config.alpha_per_s,
+            dt_s=float(dt_s),
+            margin=self._stale_margin + config.clearance_margin,
+            retreat_rad_s=config.retreat_rad_s,
+            braking_share=config.braking_share,
+            qdd_max=tuple(float(v) for v in fr3.QDD_MAX),
+        )
+
     def compute_qp_inequalities(self, state: FilterState, dt_s: float) -> Inequality | None:
-        """The rows of the last `update` (None without a field)."""
-        if self._rows_kernel is None:
+        """The rows at the last `update`'s q for the previous command `state.qd_prev` and period dt_s.
+
+        Built once per (update, qd_prev, dt_s): one launch. None without a
+        field or before an update. A non-finite row (field values that are
+        not finite where a command leads) gives one row no command meets, so
+        the filter brakes.
+
+        Raises:
+            ValueError: qd_prev not a finite (7,) vector or dt_s not finite and > 0.
+        """
+        kernel, spatial = self._rows_kernel, self._spatial
+        if kernel is None or spatial is None:
             return None
-        return self._barrier.compute_qp_inequalities(state, dt_s)
+        qd_prev = np.asarray(state.qd_prev, dtype=np.float64)
+        if qd_prev.shape != (N_QD,) or not np.all(np.isfinite(qd_prev)):
+            raise ValueError(
+                f"FieldBarrier: qd_prev must be a finite ({N_QD},) vector, got {state.qd_prev!r}"
+            )
+        dt = float(dt_s)
+        if not (math.isfinite(dt) and dt > 0.0):
+            raise ValueError(f"FieldBarrier: dt_s must be finite and > 0, got {dt_s!r}")
+        key = (self._update_count, qd_prev.tobytes(), dt)
+        if key != self._rows_key:
+            start = time.perf_counter()
+            out = kernel.rows(spatial, qd_prev, self.row_scalars(dt))
+            shape = (kernel.n_levels, kernel.n_row_points)
+            try:
+                self._barrier.set_rows(out.G.copy(), out.rhs.copy(), shape)
+                self._rows = self._barrier.compute_qp_inequalities(state, dt)
+            except ValueError:
+                self._barrier.clear()
+                self._rows = _INFEASIBLE
+            self._rows_key = key
+            if self.last_update is not None:
+                self.last_update.rows_ms = (time.perf_counter() - start) * 1e3
+        return self._rows

@@ -24,8 +24,8 @@ import numpy as np
 
 from services.filter.qp.base import QPBackend, QPResult, QPStatus
 
-if TYPE_CHECKING:  # safety_filter may import this module when it wires pruning in
-    from services.filter.safety_filter import FilterQP
+if TYPE_CHECKING:  # filter_qp does not import this module; the annotation only needs the name
+    from services.filter.filter_qp import FilterQP
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -49,6 +49,40 @@ class PrunedSolve:
     rounds: int
     max_violation: float
     violation: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class PrunableRows:
+    """A split of the m rows of a QP into fixed (always solved) and prunable ones, as index arrays.
+
+    Build it once per row layout (`from_mask`) and pass it to `PrunedSolver.solve`
+    instead of the mask to skip the per-call split.
+
+    Attributes:
+        mask: (m,) bool, True on prunable rows (read-only).
+        fixed: indices of the fixed rows, ascending (read-only).
+        candidates: indices of the prunable rows, ascending (read-only).
+        span: (start, stop) when the candidates are one contiguous range, else None.
+    """
+
+    mask: np.ndarray
+    fixed: np.ndarray
+    candidates: np.ndarray
+    span: tuple[int, int] | None
+
+    @classmethod
+    def from_mask(cls, mask: np.ndarray) -> PrunableRows:
+        """The split of a (m,) bool mask (True = prunable)."""
+        mask = np.array(mask, dtype=bool)
+        if mask.ndim != 1:
+            raise ValueError(f"PrunableRows: mask must be 1-D, got shape {mask.shape}")
+        fixed, candidates = np.flatnonzero(~mask), np.flatnonzero(mask)
+        span = None
+        if candidates.size and candidates[-1] - candidates[0] + 1 == candidates.size:
+            span = (int(candidates[0]), int(candidates[-1]) + 1)
+        for array in (mask, fixed, candidates):
+            array.setflags(write=False)
+        return cls(mask=mask, fixed=fixed, candidates=candidates, span=span)
 
 
 def prunable_mask(qp: FilterQP, names: Sequence[str]) -> np.ndarray:
@@ -97,51 +131,78 @@ class PrunedSolver:
         self._max_rounds = int(max_rounds)
         self._tol = float(tol)
 
-    def initial_rows(self, qp: FilterQP, prunable: np.ndarray, z_ref: np.ndarray | None = None) -> np.ndarray:
-        """(m,) bool: every non-prunable row and the k prunable rows of least slack at z_ref (0 if None)."""
-        return self._first_rows(
-            np.asarray(prunable, dtype=bool), qp.h if z_ref is None else qp.h - qp.G @ z_ref
-        )
+    @property
+    def max_rows(self) -> int:
+        return self._k
 
-    def _first_rows(self, prunable: np.ndarray, slack: np.ndarray) -> np.ndarray:
-        """(m,) bool of the first round's rows, from the slack (m,) of every row at the reference point."""
-        chosen = ~prunable
-        candidates = np.flatnonzero(prunable)
-        if candidates.size <= self._k:
-            chosen[candidates] = True
-            return chosen
-        chosen[candidates[np.argpartition(slack[candidates], self._k - 1)[: self._k]]] = True
+    def initial_rows(
+        self, qp: FilterQP, prunable: np.ndarray | PrunableRows, z_ref: np.ndarray | None = None
+    ) -> np.ndarray:
+        """(m,) bool: every non-prunable row and the k prunable rows of least slack at z_ref (0 if None)."""
+        split = self._split(qp, prunable)
+        chosen = np.zeros(qp.h.shape[0], dtype=bool)
+        chosen[self._first_rows(split, qp.h if z_ref is None else qp.h - qp.G @ z_ref)] = True
         return chosen
 
-    def solve(self, qp: FilterQP, prunable: np.ndarray, z_ref: np.ndarray | None = None) -> PrunedSolve:
-        """Solve `qp` pruning the rows where `prunable` ((m,) bool) is True.
+    @staticmethod
+    def _split(qp: FilterQP, prunable: np.ndarray | PrunableRows) -> PrunableRows:
+        split = prunable if isinstance(prunable, PrunableRows) else PrunableRows.from_mask(prunable)
+        if split.mask.shape != qp.h.shape:
+            raise ValueError(f"PrunedSolver.solve: mask {split.mask.shape} does not match h {qp.h.shape}")
+        return split
+
+    def _first_rows(self, split: PrunableRows, slack: np.ndarray) -> np.ndarray:
+        """Sorted indices of the first round's rows, from the slack (m,) of every row at the reference."""
+        candidates = split.candidates
+        if candidates.size <= self._k:
+            return np.arange(split.mask.shape[0])
+        if split.span is not None:
+            start, stop = split.span
+            picked = np.argpartition(slack[start:stop], self._k - 1)[: self._k]
+            picked += start
+        else:
+            picked = candidates[np.argpartition(slack[candidates], self._k - 1)[: self._k]]
+        rows = np.concatenate([split.fixed, picked])
+        rows.sort()
+        return rows
+
+    def solve(
+        self, qp: FilterQP, prunable: np.ndarray | PrunableRows, z_ref: np.ndarray | None = None
+    ) -> PrunedSolve:
+        """Solve `qp` pruning the rows where `prunable` is True.
 
         Every row is formed (the caller built the full QP) and every row is
         checked at each round's answer; only the chosen rows reach the backend.
 
         Args:
             qp: the full QP.
-            prunable: (m,) bool mask of rows that may be left out (see `prunable_mask`).
+            prunable: (m,) bool mask of rows that may be left out (see `prunable_mask`),
+                or its `PrunableRows` split.
             z_ref: (n,) point to rank rows by slack at, e.g. the last solution; z = 0 if None.
+
+        Raises:
+            ValueError: the mask does not match the QP's rows.
         """
-        prunable = np.asarray(prunable, dtype=bool)
-        if prunable.shape != qp.h.shape:
-            raise ValueError(f"PrunedSolver.solve: mask {prunable.shape} does not match h {qp.h.shape}")
-        n = qp.q.shape[0]
-        chosen = self._first_rows(prunable, qp.h if z_ref is None else qp.h - qp.G @ z_ref)
+        split = self._split(qp, prunable)
+        n, G, h = qp.q.shape[0], qp.G, qp.h
+        if z_ref is None:
+            slack = h
+        else:
+            slack = G @ z_ref
+            np.subtract(h, slack, out=slack)
+        rows = self._first_rows(split, slack)
         total_ms = 0.0
         worst = np.nan
-        rows = np.flatnonzero(chosen)
         violation: np.ndarray | None = None
         for round_index in range(1, self._max_rounds + 1):
-            rows = np.flatnonzero(chosen)
             backend = self._backend if round_index == 1 else self._refine
-            result = backend.solve(qp.P, qp.q, qp.G[rows], qp.h[rows])
+            result = backend.solve(qp.P, qp.q, G.take(rows, axis=0), h.take(rows))
             total_ms += result.solve_ms
             if not result.ok:
                 failed = QPBackend.failed(n, result.status, total_ms, f"round {round_index}: {result.detail}")
                 return PrunedSolve(result=failed, rows_used=rows, rounds=round_index, max_violation=np.nan)
-            violation = qp.G @ result.x - qp.h
+            violation = G @ result.x
+            violation -= h
             worst = float(violation.max(initial=-np.inf))
             if worst <= self._tol:
                 solved = QPResult(x=result.x, status=QPStatus.SOLVED, solve_ms=total_ms, detail=result.detail)
@@ -152,8 +213,9 @@ class PrunedSolver:
                     max_violation=worst,
                     violation=violation,
                 )
-            violated = violation > self._tol
-            if np.any(violated[rows]):  # the backend missed a row it was given: more rows cannot help
+            violated = np.flatnonzero(violation > self._tol)
+            # the backend missed a row it was given, or some row is NaN at the answer: more rounds cannot help
+            if np.isnan(worst) or np.any(violation[rows] > self._tol):
                 detail = f"round {round_index}: solver left a row violated by {worst:.3g}"
                 failed = QPBackend.failed(n, QPStatus.FAILED, total_ms, detail)
                 return PrunedSolve(
@@ -163,7 +225,8 @@ class PrunedSolver:
                     max_violation=worst,
                     violation=violation,
                 )
-            chosen |= violated
+            if round_index < self._max_rounds:
+                rows = np.union1d(rows, violated)
         detail = f"pruning: rows still violated by {worst:.3g} after {self._max_rounds} rounds"
         failed = QPBackend.failed(n, QPStatus.MAX_ITER, total_ms, detail)
         return PrunedSolve(

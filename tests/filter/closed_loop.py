@@ -17,11 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from services.filter.config import BarrierConfig, FilterConfig, SurfaceSamplesConfig
+from services.filter.config import BarrierConfig, FilterConfig, SurfaceSamplesConfig, TrackingConfig
 from services.filter.field_barrier import FieldBarrier
 from services.filter.safety_filter import FilterStatus, SafetyFilter
 from services.filter.surface_samples import SurfaceSampleSet
-from services.poisson.config import PoissonConfig
+from services.poisson.config import DualGridConfig, PoissonConfig
 from services.poisson.queries import GridField, query_dual
 from services.sim import SimConfig
 from services.sim.grasp_event import GraspEvent, GraspWatcher
@@ -47,11 +47,12 @@ class ClosedLoopRun:
 
     Attributes:
         min_h: FieldBarrier.last_update.min_h (every sample), NaN without barrier.
-        min_h_moving: min h over the samples of every group but BASE_LINK.
+        min_h_moving: min h over the samples of every group but BASE_LINK (the barrier's interpolant).
         statuses: filter status per tick.
         collisions: the monitor's contact onsets.
         min_clearance_m: smallest clearance seen (sampled every `clearance_every` ticks).
         tcp: (3,) measured TCP position per tick.
+        qd: (7,) commanded joint velocity per tick (rad/s).
         object_drift_m: largest move of the held object in the hand frame (m), 0 if none held.
         grasp_events: the grasp watcher's events, applied to the samples as they came.
         solves: field solves done.
@@ -63,6 +64,7 @@ class ClosedLoopRun:
     collisions: list[Collision] = field(default_factory=list)
     min_clearance_m: float = math.inf
     tcp: list[np.ndarray] = field(default_factory=list)
+    qd: list[np.ndarray] = field(default_factory=list)
     object_drift_m: float = 0.0
     grasp_events: list[GraspEvent] = field(default_factory=list)
     solves: int = 0
@@ -78,6 +80,19 @@ class ClosedLoopRun:
     @property
     def contact_bodies(self) -> set[str]:
         return {b for pair in self.contact_pairs for b in pair}
+
+    def chatter(self, ticks: int = 500) -> dict[str, float]:
+        """Over the last `ticks`: max |qd| (rad/s), mean and max |qd(k+1) - qd(k)| (rad/s) and the TCP's
+        largest extent (m)."""
+        qd = np.array(self.qd[-ticks:])
+        step = np.abs(np.diff(qd, axis=0))
+        tcp = np.array(self.tcp[-ticks:])
+        return {
+            "max_qd": float(np.abs(qd).max()),
+            "mean_step": float(step.mean()),
+            "max_step": float(step.max()),
+            "tcp_extent_m": float(np.ptp(tcp, axis=0).max()),
+        }
 
     def summary(self) -> str:
         bad = sorted({s.value for s in self.statuses if s is not FilterStatus.OK})
@@ -102,15 +117,19 @@ def robot_samples(kinematics: FR3Kinematics, cache_dir: Path) -> SurfaceSampleSe
 
 
 def make_filter(
-    kinematics: FR3Kinematics, samples: SurfaceSampleSet, *, barrier: bool, alpha_per_s: float = 5.0
+    kinematics: FR3Kinematics,
+    samples: SurfaceSampleSet,
+    *,
+    barrier: bool,
+    alpha_per_s: float = 5.0,
+    tracking: TrackingConfig | None = None,
 ) -> SafetyFilter:
-    """The filter with the field barrier on `samples`, or without any barrier."""
+    """The filter with the field barrier on `samples`, or without any barrier (default tracking if None)."""
     config = BarrierConfig(enabled=barrier, alpha_per_s=alpha_per_s)
+    filter_config = FilterConfig(barrier=config, tracking=tracking or TrackingConfig())
     if not barrier:
-        return SafetyFilter(FilterConfig(barrier=config), kinematics)
-    return SafetyFilter(
-        FilterConfig(barrier=config), kinematics, barriers=[FieldBarrier(config, samples=samples)]
-    )
+        return SafetyFilter(filter_config, kinematics)
+    return SafetyFilter(filter_config, kinematics, barriers=[FieldBarrier(config, samples=samples)])
 
 
 def straight_chunk(
@@ -126,11 +145,13 @@ def straight_chunk(
     return ActionChunk(start_time_s=sim.time_s, dt_s=duration_s / (n - 1), actions=rows)
 
 
-def moving_min_h(levels: tuple[GridField, ...], samples: SurfaceSampleSet, q: np.ndarray) -> float:
-    """min h of the field over the samples of every group except BASE_LINK."""
+def moving_min_h(
+    levels: tuple[GridField, ...], samples: SurfaceSampleSet, q: np.ndarray, interpolant: str
+) -> float:
+    """min h of the field (by `interpolant`) over the samples of every group except BASE_LINK."""
     keep = samples.link_index != samples.group_names.index(BASE_LINK)
     fine = levels[1] if len(levels) > 1 else None
-    return float(query_dual(levels[0], fine, samples.points_world(q)[keep])["h"].min())
+    return float(query_dual(levels[0], fine, samples.points_world(q)[keep], interpolant)["h"].min())
 
 
 def _object_in_hand(sim: Simulation) -> np.ndarray:
@@ -161,6 +182,7 @@ def run_closed_loop(
     """
     run = ClosedLoopRun()
     barrier = filt.field_barrier
+    interpolant = barrier.config.interpolant if barrier is not None else BarrierConfig().interpolant
     moving = bool(sim.scene.dynamic)
     levels: tuple[GridField, ...] = ()
     stamp = -math.inf
@@ -181,7 +203,7 @@ def run_closed_loop(
         run.statuses.append(out.diagnostics.status)
         update = barrier.last_update if barrier is not None else None
         run.min_h.append(update.min_h if update is not None else math.nan)
-        run.min_h_moving.append(moving_min_h(levels, samples, q))
+        run.min_h_moving.append(moving_min_h(levels, samples, q, interpolant))
         event = grasp_watcher.update(sim.model, sim.data, sim.is_grasped) if grasp_watcher else None
         if event is not None:
             run.grasp_events.append(event)
@@ -189,6 +211,7 @@ def run_closed_loop(
             if event.grasped:
                 samples.add_held_object(event.points_in_hand_m, event.object_name, event.cover_radius_m)
         sim.command(out.qd_cmd)
+        run.qd.append(out.qd_cmd.copy())
         run.collisions.extend(sim.step().collisions)
         run.tcp.append(sim.tcp_pose().position)
         if len(run.statuses) % clearance_every == 0:
@@ -212,6 +235,9 @@ def run_scene(
     chunk_s: float = 1.0,
     duration_s: float = 1.5,
     resolve_period_s: float = 0.05,
+    tracking: TrackingConfig | None = None,
+    grid: VoxelGrid = GRID,
+    dual: DualGridConfig | None = None,
 ) -> tuple[Simulation, ClosedLoopRun]:
     """One episode: the TCP driven by `tcp_delta_m` (world) in `chunk_s`, then held there.
 
@@ -219,10 +245,14 @@ def run_scene(
     `grasp_offset_m` in the TCP frame) and is left out of the occupancy; with
     `inject` too, a GraspWatcher (the sim node's) reports the grasp on the
     first tick and its samples join the filter's sample set from then on.
+    `scene` is a scene name or a YAML path; a scene with moving obstacles is
+    re-solved every `resolve_period_s`, with dh/dt the raw difference of
+    successive fields. The ground truth is rasterised on `grid` and solved as
+    one level or, with `dual`, as the paper's coarse level + fine window.
     """
     sim = Simulation(SimConfig(scene=scene))
     samples = robot_samples(kinematics, cache_dir)
-    filt = make_filter(kinematics, samples, barrier=barrier)
+    filt = make_filter(kinematics, samples, barrier=barrier, tracking=tracking)
     exclude: tuple[str, ...] = ()
     watcher = None
     if held:
@@ -235,7 +265,8 @@ def run_scene(
             )
     target = sim.tcp_pose().position + np.asarray(tcp_delta_m)
     chunk = straight_chunk(sim, target, chunk_s, gripper=1.0 if held else 0.0)
-    truth = GroundTruthField(GRID, poisson=PoissonConfig(epsilon_m=SAMPLES_EPSILON_M, method="multigrid"))
+    poisson = PoissonConfig(epsilon_m=SAMPLES_EPSILON_M, method="multigrid")
+    truth = GroundTruthField(grid, poisson=poisson, dual=dual)
     run = run_closed_loop(
         sim,
         filt,

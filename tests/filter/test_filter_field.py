@@ -6,6 +6,8 @@ Oracle: the plane field h = x_wall - x, whose value at every sample is known ana
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -14,6 +16,8 @@ import warp as wp
 from services.filter.config import BarrierConfig, FilterConfig, SurfaceSamplesConfig
 from services.filter.constraints.base import FilterState
 from services.filter.field_barrier import FieldBarrier
+from services.filter.qp.base import QPResult
+from services.filter.qp.daqp import DaqpBackend
 from services.filter.safety_filter import FilterStatus, SafetyFilter, brake_command
 from services.filter.surface_samples import SurfaceSampleSet
 from services.poisson.queries import GridField
@@ -117,8 +121,9 @@ def test_field_age_reaches_every_barrier_row(
     rows_old = barrier.compute_qp_inequalities(state, DT).h
     assert fresh.diagnostics.status == old.diagnostics.status == FilterStatus.OK
     assert barrier.last_update is not None and barrier.last_update.field_age_s == pytest.approx(0.08)
-    # h - rate * age in every row: alpha (h + gap) + dh/dt drops by alpha * rate * age
-    np.testing.assert_allclose(rows_fresh - rows_old, ALPHA * rate * 0.08, atol=1e-9)
+    # every row uses h - rate * age: each is tighter for the older field (by how much is the row
+    # formula's business, tests/filter/test_field_barrier.py), and the reported min h drops by it
+    assert rows_old.shape == rows_fresh.shape and np.all(rows_fresh - rows_old > 1e-6)
     drop = fresh.diagnostics.barrier_min_h - old.diagnostics.barrier_min_h
     assert drop == pytest.approx(rate * 0.08, abs=1e-9)
     assert old.diagnostics.field_age_s == pytest.approx(0.08)
@@ -170,3 +175,34 @@ def test_non_finite_gripper_width_is_a_bad_state(
     assert out.diagnostics.status == FilterStatus.NO_STATE
     assert out.diagnostics.detail == "gripper_width_m is not a finite number"
     assert filt.input_error_counts["state"] == 1
+
+
+class _OffsetDaqp(DaqpBackend):
+    """DAQP whose answers are moved by a fixed offset: a solver that reports SOLVED for a wrong point."""
+
+    def __init__(self, offset: float) -> None:
+        super().__init__()
+        self.offset = offset
+
+    def solve(self, P: np.ndarray, q: np.ndarray, G: np.ndarray, h: np.ndarray) -> QPResult:
+        result = super().solve(P, q, G, h)
+        return dataclasses.replace(result, x=result.x + self.offset)
+
+
+def test_a_pruned_answer_that_violates_a_row_brakes(
+    kin: FR3Kinematics, samples: SurfaceSampleSet, samples_config: SurfaceSamplesConfig, x_wall: float
+) -> None:
+    """Through the pruned solve the check of every row at the answer still decides (rows bind from rest)."""
+    barrier_config = BarrierConfig(enabled=True, alpha_per_s=ALPHA, samples=samples_config)
+    for offset, ok in ((1e-3, False), (1e-9, True)):
+        block = FieldBarrier(barrier_config, samples=samples)
+        block.set_field([_plane_field(x_wall)])
+        config = FilterConfig(barrier=barrier_config)
+        filt = SafetyFilter(config, kin, barriers=[block], backend=_OffsetDaqp(offset))
+        out = filt.step(0.2, fr3.Q_HOME, np.zeros(7), _hold_chunk(kin, fr3.Q_HOME), 0.2)
+        assert (out.diagnostics.status == FilterStatus.OK) is ok, out.diagnostics.detail
+        if not ok:
+            assert "solver left a row violated by 0.001" in out.diagnostics.detail
+            np.testing.assert_array_equal(out.qd_cmd, np.zeros(7))
+        else:
+            assert out.diagnostics.barrier_rows_used == barrier_config.prune_rows

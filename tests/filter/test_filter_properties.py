@@ -3,9 +3,12 @@
 Random joint states inside the datasheet limits, random previous commands,
 random chunks and random barriers (point-barrier rows from raw arrays, or a
 small random Poisson-like GridField seen through the FieldBarrier). Oracle:
-the rows are rebuilt here from the datasheet numbers and the raw barrier data,
-not taken from the filter's blocks, and a brake is accepted only when those
-rows leave no strictly feasible joint velocity (scipy's LP says so).
+the limit rows are rebuilt here from the datasheet numbers, the point-barrier
+rows from the raw barrier data (the field barrier's are its own, checked
+against a direct query of the field's h), and a brake is accepted only when
+those rows leave no strictly feasible joint velocity (scipy's LP says so).
+Derandomized (a fixed example sequence, no database): the same examples in
+every run and in CI; `example` pins cases that once broke the oracle.
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import scipy.optimize
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
@@ -43,8 +46,14 @@ LIBFRANKA_FR3 = np.array(
         [5.26, 0.35, 34.0, 3.01960, -3.01960],
     ]
 )
+# A scaled LP row's right-hand side is clipped to +-this (rad/s); see _lp_margin.
+RHS_CLIP = 1e3
 PROPERTY_SETTINGS = settings(
-    max_examples=60, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow]
+    max_examples=60,
+    deadline=None,
+    database=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow],
 )
 
 
@@ -85,23 +94,53 @@ def _limit_rows(q: np.ndarray, qd_prev: np.ndarray, config: FilterConfig) -> tup
 
 
 def _lp_margin(lower: np.ndarray, upper: np.ndarray, A: np.ndarray, b: np.ndarray) -> float:
-    """max t <= 1 such that some qd meets lower + t <= qd <= upper - t and A_i qd + t |A_i| <= b_i."""
-    norms = np.linalg.norm(A, axis=1)
-    flat = norms < 1e-12  # rows 0 . qd <= b_i: met by any qd or by none
+    """max t <= 1 such that some qd meets lower + t <= qd <= upper - t and A_i qd + t |A_i| <= b_i.
+
+    t is how far (rad/s, Euclidean for the rows) qd can keep from every row;
+    the filter had room to solve when t > 0. The LP is always feasible
+    (t -> -inf meets every row), so HiGHS must report an optimum; it is
+    solved with each row divided by |A_i| (the same set): HiGHS drops matrix
+    entries below 1e-9, and a row like 5e-10 qd_1 <= -0.5 (a gradient of
+    1e-9) became 0 <= -0.5, "infeasible". The scaled right-hand sides are
+    clipped to +-RHS_CLIP: for t >= 0 every qd lies in [lower, upper], where
+    |u . qd| <= |QD_MAX| < 11 for a unit u, so a row above RHS_CLIP does not
+    bind there and one below -RHS_CLIP cannot be met; the answer is exact
+    when it is >= 0 and stays < 0 otherwise. Rows with A_i = 0 are 0 <= b_i:
+    met by any qd or by none.
+    """
+    scale = np.max(np.abs(A), axis=1, initial=0.0)
+    flat = scale == 0.0
     if np.any(b[flat] < 0.0):
         return -np.inf
-    A, b = A[~flat], b[~flat]
+    A, b, scale = A[~flat] / scale[~flat, None], b[~flat], scale[~flat]
+    norms = np.linalg.norm(A, axis=1)  # in [1, sqrt(7)]: no under- or overflow
+    with np.errstate(over="ignore"):
+        rhs = np.clip(b / scale / norms, -RHS_CLIP, RHS_CLIP)
     box = np.vstack([np.eye(N_QD), -np.eye(N_QD)])
     A_ub = np.vstack(
-        [np.hstack([A, np.linalg.norm(A, axis=1)[:, None]]), np.hstack([box, np.ones((2 * N_QD, 1))])]
+        [np.hstack([A / norms[:, None], np.ones((A.shape[0], 1))]), np.hstack([box, np.ones((2 * N_QD, 1))])]
     )
-    b_ub = np.concatenate([b, upper, -lower])
+    b_ub = np.concatenate([rhs, upper, -lower])
     cost = np.zeros(N_QD + 1)
     cost[-1] = -1.0
     bounds = [(None, None)] * N_QD + [(None, 1.0)]
     result = scipy.optimize.linprog(cost, A_ub=A_ub, b_ub=b_ub, bounds=bounds, method="highs")
     assert result.status == 0, result.message
     return float(result.x[-1])
+
+
+def test_lp_margin_is_exact_for_rows_of_any_scale() -> None:
+    """The oracle itself: a known margin, unchanged when a row is scaled by 1e-10; tiny rows solve."""
+    lower, upper = -np.ones(N_QD), np.ones(N_QD)
+    row = np.zeros((1, N_QD))
+    row[0, 0] = 1.0
+    assert _lp_margin(lower, upper, np.zeros((0, N_QD)), np.zeros(0)) == pytest.approx(1.0)
+    # qd_1 <= 0.5 and -1 + t <= qd_1: t = 0.75 at qd_1 = -0.25
+    assert _lp_margin(lower, upper, row, np.array([0.5])) == pytest.approx(0.75)
+    assert _lp_margin(lower, upper, 1e-10 * row, np.array([0.5e-10])) == pytest.approx(0.75)
+    # the case that broke the oracle: -5e-10 qd_1 <= -0.5 needs qd_1 >= 1e9, far outside the box
+    assert _lp_margin(lower, upper, -5e-10 * row, np.array([-0.5])) < 0.0
+    assert _lp_margin(lower, upper, np.zeros((1, N_QD)), np.array([-1e-3])) == -np.inf
 
 
 def _check(
@@ -161,6 +200,27 @@ def point_barrier_cases(draw: st.DrawFn) -> dict:
     return case
 
 
+# Found by a random run: a 1e-9 gradient makes the only barrier row -5e-10 qd_1 <= -0.5
+# (infeasible, so the filter brakes), which HiGHS read as 0 <= -0.5 before _lp_margin scaled rows.
+_JACOBIAN = np.zeros((1, 3, N_QD))
+_JACOBIAN[0, 0, 0] = 0.5
+TINY_GRADIENT_CASE = {
+    "q": np.array([-2.7437, -1.7837, -2.9007, -3.0421, -2.8065, 0.5445, -3.0159]),
+    "qd_prev": np.zeros(N_QD),
+    "offset": np.zeros(3),
+    "rotation": np.zeros(3),
+    "duration": 1.0,
+    "time": 0.0,
+    "barrier": {
+        "h": np.zeros((1, 1)),
+        "grad": np.full((1, 1, 3), 1e-9),
+        "dh_dt": np.full((1, 1), -0.5),
+        "gap": np.zeros((1, 1)),
+        "jacobians": _JACOBIAN,
+    },
+}
+
+
 @pytest.mark.parametrize("backend", known_backends())
 def test_every_row_holds_or_the_filter_brakes_point_barrier(kin: FR3Kinematics, backend: str) -> None:
     config = FilterConfig(qp=QPConfig(backend=backend))
@@ -171,6 +231,7 @@ def test_every_row_holds_or_the_filter_brakes_point_barrier(kin: FR3Kinematics, 
 
     @PROPERTY_SETTINGS
     @given(case=point_barrier_cases())
+    @example(case=TINY_GRADIENT_CASE)
     def check(case: dict) -> None:
         data = case["barrier"]
         barrier.update(data["h"], data["grad"], data["dh_dt"], data["gap"], data["jacobians"])
@@ -256,24 +317,16 @@ def test_every_row_holds_or_the_filter_brakes_field_barrier(kin: FR3Kinematics, 
         bounds = _limit_rows(q, qd_prev, config)
         # the filter's own stacked barrier rows, to the filter's tolerance
         rows = barrier.compute_qp_inequalities(FilterState(time_s=case["time"], q=q, qd_prev=qd_prev), DT)
-        assert rows is not None and rows.n_rows == len(fields) * sample_set.count
+        moving = sample_set.point_joint > 0  # the fixed base's samples have no rows: no command moves them
+        assert rows is not None and rows.n_rows == len(fields) * np.count_nonzero(moving)
         _check(out.diagnostics.status, out.qd_cmd, qd_prev, bounds, rows.G[:, :N_QD], rows.h, ROW_TOL)
-        # independent oracle: the paper's rows from a direct query of the field (float32 field)
-        sample = query_dual(fields[0], fields[1] if len(fields) > 1 else None, sample_set.points_world(q))
-        jac = sample_set.jacobians(q)
-        h = sample["h"].astype(np.float64)
-        suffixes = ["c", "f"][: len(fields)]
-        A = np.vstack([-np.einsum("nk,nkj->nj", sample[f"grad_{s}"], jac) for s in suffixes])
-        gaps = (
-            [np.zeros_like(h)]
-            if len(fields) == 1
-            else [np.maximum(sample[f"gap_{s}"], 0.0) for s in suffixes]
-        )
-        b = np.concatenate(
-            [ALPHA * (h + gap) + sample[f"dh_dt_{s}"] for gap, s in zip(gaps, suffixes, strict=True)]
-        )
-        _check(out.diagnostics.status, out.qd_cmd, qd_prev, bounds, A, b, 1e-5)
-        assert out.diagnostics.barrier_min_h == pytest.approx(float(h.min()), abs=1e-6)
+        # independent of the kernel: the h the rows use, from a direct query of the field at the row samples.
+        # (The rows themselves are no longer the paper's continuous rows at y, which this test rebuilt
+        # here: the field barrier now states discrete-time rows with margins and caps; their numpy twin
+        # is the barrier's own test oracle, tests/filter/test_field_barrier.py.)
+        fine = fields[1] if len(fields) > 1 else None
+        sample = query_dual(fields[0], fine, sample_set.points_world(q)[moving], barrier_config.interpolant)
+        assert out.diagnostics.barrier_min_h == pytest.approx(float(sample["h"].min()), abs=1e-6)
 
     check()
     _report(statuses, barrier_bound)

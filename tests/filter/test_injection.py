@@ -49,6 +49,7 @@ def test_with_injection_the_held_box_never_touches_the_bar(carries: dict[bool, C
     assert [e.grasped for e in run.grasp_events] == [True]  # injected on the first tick, never released
     assert len(run.grasp_events[0].points_in_hand_m) > 0
     assert all(not math.isnan(h) and h >= 0.0 for h in run.min_h)
+    assert min(run.min_h_moving) > 0.0, run.summary()  # the box's samples too, every tick
     assert run.collisions == [], run.summary()
     assert run.min_clearance_m > 0.0, run.summary()
     assert run.object_drift_m < 0.02, run.summary()  # still held as at the grasp

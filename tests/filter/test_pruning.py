@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from services.filter.constraints.base import N_QD, N_VARS, Inequality, joint_box
-from services.filter.pruning import PrunedSolver, prunable_mask
+from services.filter.pruning import PrunableRows, PrunedSolver, prunable_mask
 from services.filter.qp.base import QPStatus
 from services.filter.qp.registry import known_backends, make_backend
 from services.filter.safety_filter import FilterQP, build_filter_qp
@@ -99,3 +99,44 @@ def test_rows_missed_by_the_first_round_are_added_until_all_hold(backend_name: s
     assert pruned.result.ok and pruned.rounds > 1
     assert np.max(qp.G @ pruned.result.x - qp.h) <= 1e-7
     np.testing.assert_allclose(pruned.result.x, full.x, atol=1e-6)
+
+
+def test_a_precomputed_split_gives_the_same_solve_as_the_mask() -> None:
+    qp = random_filter_qp(7)
+    mask = prunable_mask(qp, ["point_barrier[0]"])
+    split = PrunableRows.from_mask(mask)
+    assert split.span == (15, qp.h.size)  # CLF + 14 box rows, then the barrier block
+    np.testing.assert_array_equal(split.fixed, np.arange(15))
+    assert not (split.mask.flags.writeable or split.fixed.flags.writeable or split.candidates.flags.writeable)
+    z_ref = np.random.default_rng(8).normal(size=N_VARS) * 0.2
+    by_mask = PrunedSolver(make_backend("daqp"), max_rows=16, max_rounds=10).solve(qp, mask, z_ref)
+    by_split = PrunedSolver(make_backend("daqp"), max_rows=16, max_rounds=10).solve(qp, split, z_ref)
+    np.testing.assert_array_equal(by_mask.rows_used, by_split.rows_used)
+    np.testing.assert_array_equal(by_mask.result.x, by_split.result.x)
+    assert by_split.result.ok and np.all(np.diff(by_split.rows_used) > 0)  # sorted, no repeats
+
+
+def test_prunable_rows_need_not_be_contiguous() -> None:
+    """Two barrier blocks around a fixed one: the split has no span, the k rows are still the least slack."""
+    qp = random_filter_qp(9, n_rows=200)
+    mask = prunable_mask(qp, ["point_barrier[0]"])
+    mask[100:110] = False  # rows 100..109 of the barrier block always kept
+    split = PrunableRows.from_mask(mask)
+    assert split.span is None and split.fixed.size == 15 + 10
+    chosen = PrunedSolver(make_backend("daqp"), max_rows=12).initial_rows(qp, split)
+    assert np.all(chosen[~mask]) and np.count_nonzero(chosen & mask) == 12
+    assert qp.h[chosen & mask].max() <= np.sort(qp.h[mask])[11]
+    with pytest.raises(ValueError, match="does not match"):
+        PrunedSolver(make_backend("daqp"), max_rows=12).solve(qp, mask[:-1])
+
+
+def test_a_nan_row_fails_at_once() -> None:
+    """A row that is NaN at every answer (bad data nobody caught) ends the solve in round 1, unsolved."""
+    qp = random_filter_qp(10, n_rows=100)
+    h = qp.h.copy()
+    h[-1] = np.nan
+    bad = FilterQP(P=qp.P, q=qp.q, G=qp.G, h=h, rows=qp.rows)
+    pruned = PrunedSolver(make_backend("daqp"), max_rows=8, max_rounds=4).solve(
+        bad, prunable_mask(bad, ["point_barrier[0]"])
+    )
+    assert not pruned.result.ok and pruned.rounds == 1 and np.isnan(pruned.max_violation)

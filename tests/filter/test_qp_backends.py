@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.filter.config import FilterConfig
+from services.filter.config import FilterConfig, QPConfig
 from services.filter.constraints.base import FilterState
 from services.filter.qp.base import QPBackend, QPStatus
 from services.filter.qp.registry import backend_class, known_backends, make_backend
@@ -111,3 +111,29 @@ def test_updates_match_fresh_solves(name: str) -> None:
     # A size change sets the workspace up again.
     problem = _random_qp(11, m=12)
     np.testing.assert_allclose(reused.solve(*problem).x, make_backend(name).solve(*problem).x, atol=1e-7)
+
+
+def test_daqp_is_the_default_and_piqp_stays_selectable() -> None:
+    kin = FR3Kinematics()
+    assert QPConfig().backend == "daqp"
+    assert SafetyFilter(FilterConfig(), kin).backend.name == "daqp"
+    assert SafetyFilter(FilterConfig(qp=QPConfig(backend="piqp")), kin).backend.name == "piqp"
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+@pytest.mark.parametrize("row_norm", [1e-3, 1e-6, 1e-8])
+def test_short_rows_with_room_are_solved(name: str, row_norm: float) -> None:
+    """A row of norm 1e-8 asking for a 0.005 rad/s step along it, inside a 0.01 box: feasible, and solved
+    (DAQP's setup called it infeasible before short rows were rescaled); rows hold to 1e-9 absolute."""
+    P = np.diag([1.0] * 7 + [1e4])
+    box = np.hstack([np.vstack([np.eye(7), -np.eye(7)]), np.zeros((14, 1))])
+    row = np.zeros((1, 8))
+    row[0, :7] = row_norm / np.sqrt(7)
+    G = np.vstack([box, row])
+    h = np.concatenate([np.full(14, 0.01), [-0.005 * row_norm]])
+    result = make_backend(name).solve(P, np.zeros(8), G, h)
+    assert result.ok, result.detail
+    assert np.all(G @ result.x <= h + 1e-9)
+    if row_norm >= 1e-3:  # 0.1 along the row is outside the box, by far more than the tolerance
+        h[-1] = -0.1 * row_norm
+        assert not make_backend(name).solve(P, np.zeros(8), G, h).ok  # PIQP may say max_iter

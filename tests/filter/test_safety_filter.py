@@ -10,6 +10,7 @@ import pytest
 
 from services.filter.config import FilterConfig, QPConfig, TrackingConfig
 from services.filter.constraints.base import N_VARS, Constraint, FilterState, Inequality
+from services.filter.qp.base import QPResult
 from services.filter.qp.daqp import DaqpBackend
 from services.filter.qp.piqp import PiqpBackend
 from services.filter.qp.registry import known_backends
@@ -353,6 +354,30 @@ def test_solver_failure_brakes(kin: FR3Kinematics, backend: object) -> None:
     assert "QP max_iter" in out.diagnostics.detail
     np.testing.assert_allclose(out.qd_cmd, [0.29, -0.19, 0.09, 0.0, 0.0, -0.49, 0.19], atol=1e-15)
     assert out.diagnostics.solve_ms > 0.0 and out.diagnostics.input_errors == 0
+
+
+class _OffsetDaqp(DaqpBackend):
+    """DAQP whose answers are moved by a fixed offset: a solver that reports SOLVED for a wrong point."""
+
+    def __init__(self, offset: float) -> None:
+        super().__init__()
+        self.offset = offset
+
+    def solve(self, P: np.ndarray, q: np.ndarray, G: np.ndarray, h: np.ndarray) -> QPResult:
+        result = super().solve(P, q, G, h)
+        return dataclasses.replace(result, x=result.x + self.offset)
+
+
+def test_a_solved_answer_that_violates_a_row_brakes(kin: FR3Kinematics) -> None:
+    """The final check of every row at the answer, not the solver's word, decides."""
+    chunk = _line_chunk(kin, fr3.Q_HOME, offset=np.array([0.0, 0.2, 0.0]))
+    for offset, ok in ((1e-3, False), (1e-9, True)):  # from rest the acceleration rows bind
+        filt = SafetyFilter(FilterConfig(), kin, backend=_OffsetDaqp(offset))
+        out = filt.step(0.3, fr3.Q_HOME, np.zeros(7), chunk, 0.3)
+        assert (out.diagnostics.status == FilterStatus.OK) is ok, out.diagnostics.detail
+        if not ok:
+            assert out.diagnostics.detail == "QP solution violates a row by 0.001"
+            np.testing.assert_array_equal(out.qd_cmd, np.zeros(7))
 
 
 def test_internal_errors_brake_instead_of_raising(kin: FR3Kinematics) -> None:

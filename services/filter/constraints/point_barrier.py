@@ -11,18 +11,131 @@ proportion to its disagreement. As rows G z <= h on z = [qd (7), slack]:
 
     G row = [-(grad_h^T J), 0],   h row = alpha (h + gap) + dh_dt.
 
+That is `PointBarrier.update` (continuous time). The field barrier uses its
+discrete-time form over one control period, `discrete_barrier_rows` (stored
+by `update_discrete`), which its docstring states with the property it gives.
+
 The Poisson field is queried elsewhere (services.poisson.queries); this block
-only takes the tick's arrays through `update`. The point Jacobians come
-either dense, (N, 3, 7), or as `ChainPointJacobians` (the arm's spatial
-Jacobian and a joint mask), whose rows cost one matmul for every point.
+only takes the tick's arrays. The point Jacobians come either dense,
+(N, 3, 7), or as `ChainPointJacobians` (the arm's spatial Jacobian and a
+joint mask), whose rows cost one matmul for every point.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
 from services.filter.constraints.base import N_QD, N_VARS, Constraint, FilterState, Inequality
 from services.filter.point_jacobians import ChainPointJacobians
+
+INERT_ROW = 1e-9  # |grad h^T J| (field units / rad) at or below which a row is inert
+
+
+@dataclass(frozen=True, kw_only=True)
+class DiscreteRowParams:
+    """The scalars of `discrete_barrier_rows`.
+
+    Attributes:
+        alpha_per_s: alpha (1/s), > 0.
+        dt_s: control period (s), > 0.
+        margin: m, h held in reserve (stale + clearance margin, field units), >= 0.
+        retreat_rad_s: beta, the most joint speed the margins may demand along a row (rad/s).
+        braking_share: c in (0, 1], the share of qdd_max a row counts on.
+        qdd_max: (7,) joint acceleration limits (rad/s^2).
+    """
+
+    alpha_per_s: float
+    dt_s: float
+    margin: float
+    retreat_rad_s: float
+    braking_share: float
+    qdd_max: np.ndarray
+
+
+def discrete_barrier_rows(
+    *,
+    h: np.ndarray,
+    level_h: np.ndarray,
+    ahead_h: np.ndarray,
+    ahead_grad: np.ndarray,
+    ahead_dh_dt: np.ndarray,
+    jacobians: np.ndarray,
+    qd_prev: np.ndarray,
+    params: DiscreteRowParams,
+) -> Inequality:
+    """The field barrier's rows: the CBF condition over one tick, linearised about the previous command.
+
+    Per level l and point n at y, with y_p = y + J qd_prev dt the point the
+    previous command leads to and s = grad h_l(y_p)^T J (7,), the prediction
+    h_l(y + J qd dt, t + dt) ~ h_l(y_p) + dh_l/dt(y_p) dt + s . (qd - qd_prev) dt
+    is required to keep
+
+        h_l(next) >= h_l(y) - alpha dt (x - m - b),     x = h(y) + Delta_l(y),
+
+    i.e. the row -s . qd <= rhs with rhs = alpha (x - m - b) + drift, drift =
+    (h_l(y_p) - h_l(y)) / dt + dh_l/dt(y_p) - s . qd_prev. As dt -> 0 with
+    m = b = 0 it is the paper's row. The margins: m (stale + clearance) and b =
+    max(-s . qd_prev, 0)^2 / (2 A), the h a sample approaching at rate
+    -s . qd_prev uses up when braked at A = c sum_k |s_k| qdd_max_k. Then, in order:
+
+    1. margin cap: rhs >= min(alpha x + drift, -beta |s|): the margins
+       ask at most a joint speed beta along s (a sample that can hardly move,
+       |s| ~ 0, is never made infeasible by a margin), and the row without
+       margins (the paper's condition, which asks a sample below h = 0 to
+       come back at alpha |x|) is never relaxed by it;
+    2. one-tick reach: rhs >= -s . qd_prev - A dt: a row never asks s . qd to
+       change by more than the share c of one tick's acceleration can;
+    3. inert rows, |s| <= INERT_ROW: G = 0 and rhs >= 0 (no command moves that
+       sample's h; such a row could only make the QP infeasible).
+
+    Property (tested in closed loop): for a point whose row is met and not
+    relaxed by 2 or 3, moving by J qd dt in a static field, with ell the
+    linearisation error over |J (qd - qd_prev)| dt (the FR3's acceleration
+    limit keeps that below ~1e-4 m per tick) and the path's curvature,
+    h(next) >= (1 - alpha dt) h(y) + alpha dt (m + b) - ell (the active level
+    has Delta = 0 and h >= h_l): with m >= ell / (alpha dt) no sample's h falls
+    faster than (1 - alpha dt) per tick, so none that starts at h > 0 reaches
+    0, and samples settle at h ~ m rather than 0. Measured
+    (tests/filter/test_field_barrier.py, the hand slid along a Poisson slab
+    and round its edge for 1500 ticks): the uncapped rows kept it with 5e-7
+    m^2 to spare; on 24 ticks a row was capped by 2 (rounding the edge turns
+    sliding into an approach faster than the arm can brake) and h fell by up
+    to 3e-5 more, staying > 0.
+
+    Args:
+        h: (L, N) composed h at y (the same for every level, field units).
+        level_h: (L, N) h_l at y.
+        ahead_h, ahead_dh_dt: (L, N) h_l and dh_l/dt at y_p.
+        ahead_grad: (L, N, 3) grad h_l at y_p (world).
+        jacobians: (N, 3, 7) point Jacobians at q (m/rad).
+        qd_prev: (7,) the previous command (rad/s).
+        params: the scalars.
+
+    Returns:
+        (L N, 8) rows on z = [qd, slack], row l N + n.
+    """
+    alpha, dt = params.alpha_per_s, params.dt_s
+    s = np.einsum("lnk,nkj->lnj", ahead_grad, jacobians)
+    along = s @ qd_prev
+    norm = np.linalg.norm(s, axis=-1)
+    share = params.braking_share * (np.abs(s) @ np.asarray(params.qdd_max, dtype=float))
+    approach = np.maximum(-along, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        brake = np.where(share > 0.0, approach**2 / (2.0 * share), 0.0)
+    x = 2.0 * h - level_h
+    drift = (ahead_h - level_h) / dt + ahead_dh_dt - along
+    full = alpha * (x - params.margin - brake) + drift
+    plain = alpha * x + drift
+    rhs = np.maximum(full, np.minimum(plain, -params.retreat_rad_s * norm))
+    rhs = np.maximum(rhs, -along - share * dt)
+    inert = norm <= INERT_ROW
+    rhs = np.where(inert, np.maximum(rhs, 0.0), rhs)
+    levels, points = h.shape
+    G = np.zeros((levels * points, N_VARS))
+    G[:, :N_QD] = np.where(inert[..., None], 0.0, -s).reshape(levels * points, N_QD)
+    return Inequality(G=G, h=rhs.reshape(levels * points))
 
 
 def _as_finite(name: str, value: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
@@ -124,8 +237,12 @@ class PointBarrier(Constraint):
         rhs = (self._alpha * (h_arr + gap_arr) + dh_dt_arr).reshape(L * N)
         self._rows, self._shape = Inequality(G=G, h=rhs), (L, N)
 
+    def update_discrete(self, rows: Inequality, shape: tuple[int, int]) -> None:
+        """Store rows of `discrete_barrier_rows` for (L levels, N points) (checked as `set_rows`)."""
+        self.set_rows(rows.G, rows.h, shape)
+
     def set_rows(self, G: np.ndarray, h: np.ndarray, shape: tuple[int, int]) -> None:
-        """Store rows built elsewhere by the same formula (the field barrier's kernel).
+        """Store rows built elsewhere (the field barrier's kernel: `discrete_barrier_rows`).
 
         Args:
             G: (L * N, 8) rows, row l * N + n for level l and point n (taken, not copied).

@@ -36,7 +36,7 @@ class QPResult:
 
     @property
     def ok(self) -> bool:
-        return self.status == QPStatus.SOLVED and bool(np.all(np.isfinite(self.x)))
+        return self.status == QPStatus.SOLVED and bool(np.isfinite(self.x).all())
 
 
 class QPBackend(abc.ABC):
