@@ -145,7 +145,7 @@ def test_scene_raster_has_the_clutter_moving_ball_and_object_but_not_the_robot()
     sim.reset(0)
     level = occupancy_grid(sim.model, sim.data, SCENE_GRID)
     occ = level.values
-    assert _occupied_at(occ, SCENE_GRID, [0.5, 0.0, 0.3])  # the post
+    assert _occupied_at(occ, SCENE_GRID, [0.5, 0.0, 0.15])  # the post
     assert _occupied_at(occ, SCENE_GRID, [0.3, 0.2, -0.03])  # the table
     assert _occupied_at(occ, SCENE_GRID, sim.task.object_pose.position)  # the cube
     for name, (position, _) in sim.link_poses().items():
