@@ -52,3 +52,12 @@ def test_bad_config_names_file_and_field(tmp_path: Path, text: str, message: str
 def test_missing_file_is_named(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"nope\.yaml: cannot read config file"):
         load_stack(tmp_path / "nope.yaml")
+
+
+def test_fixed_length_tuple_fields_take_lists() -> None:
+    corner, size = "poisson.grid.fine_min_corner_m", "poisson.grid.fine_size_m"
+    stack = load_stack("deploy/sim.yaml", [f"{corner}=[0.27, -0.43, -0.05]", f"{size}=[0.48, 0.88, 0.44]"])
+    assert stack.poisson.grid.fine_min_corner_m == (0.27, -0.43, -0.05)
+    assert stack.poisson.grid.fine_size_m == (0.48, 0.88, 0.44)
+    with pytest.raises(ConfigError, match=r"fine_size_m: expected 3 values"):
+        load_stack("deploy/sim.yaml", ["poisson.grid.fine_size_m=[0.5, 0.5]"])
