@@ -19,6 +19,7 @@ import pinocchio as pin
 
 from vlpsa import fr3
 from vlpsa.errors import ConfigError
+from vlpsa.rotations import quat_wxyz_to_rotation
 from vlpsa.types import Pose
 
 # URDF frame of the tool centre point: fr3_hand + TCP_OFFSET_M along its z axis.
@@ -32,19 +33,12 @@ def _rotation_to_quat_wxyz(rotation: np.ndarray) -> np.ndarray:
     return np.array([quat.w, quat.x, quat.y, quat.z])
 
 
-def _quat_wxyz_to_rotation(quat_wxyz: np.ndarray) -> np.ndarray:
-    w, x, y, z = (float(v) for v in quat_wxyz)
-    quat = pin.Quaternion(w, x, y, z)
-    quat.normalize()
-    return quat.toRotationMatrix()
-
-
 def _base_transform(base_pose: np.ndarray | Pose | None) -> tuple[np.ndarray, np.ndarray]:
     """(rotation (3, 3), translation (3,)) of the robot base in world."""
     if base_pose is None:
         return np.eye(3), np.zeros(3)
     if isinstance(base_pose, Pose):
-        return _quat_wxyz_to_rotation(base_pose.quat_wxyz), np.asarray(base_pose.position, float).copy()
+        return quat_wxyz_to_rotation(base_pose.quat_wxyz), np.asarray(base_pose.position, float).copy()
     matrix = np.asarray(base_pose, dtype=float)
     if matrix.shape != (4, 4) or not np.all(np.isfinite(matrix)):
         raise ConfigError(f"base_pose: expected a finite 4x4 homogeneous matrix, got shape {matrix.shape}")

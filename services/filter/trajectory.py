@@ -8,6 +8,7 @@ import numpy as np
 import pinocchio as pin
 
 from vlpsa.errors import VlpsaError
+from vlpsa.rotations import quat_wxyz_to_rotation
 from vlpsa.types import ActionChunk, ActionSpace
 
 _POSE_COLUMNS = 8  # [x, y, z, qw, qx, qy, qz, gripper]
@@ -16,18 +17,6 @@ _WAYPOINT_SNAP = 1e-9  # in waypoint intervals
 
 class TrajectoryError(VlpsaError):
     """An action chunk cannot be read as a TCP trajectory."""
-
-
-def quat_wxyz_to_rotation(quat_wxyz: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation matrix of a quaternion [w, x, y, z] (normalised first)."""
-    w, x, y, z = np.asarray(quat_wxyz, dtype=float) / np.linalg.norm(quat_wxyz)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.filter.trajectory import quat_wxyz_to_rotation
 from services.perception.config import OccupancyConfig, TargetClearingConfig
+from vlpsa.rotations import quat_wxyz_to_rotation
 from vlpsa.types import Pose, TaskSpec
 
 

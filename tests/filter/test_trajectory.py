@@ -6,7 +6,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from services.filter.trajectory import DesiredTrajectory, TrajectoryError, quat_wxyz_to_rotation
+from services.filter.trajectory import DesiredTrajectory, TrajectoryError
+from vlpsa.rotations import quat_wxyz_to_rotation
 from vlpsa.types import ActionChunk, ActionSpace
 
 
