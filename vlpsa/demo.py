@@ -96,6 +96,13 @@ def human_summary(run_dir: Path, s: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _next(inbox: queue.SimpleQueue[Delivery], timeout_s: float) -> Delivery | None:
+    try:
+        return inbox.get(timeout=timeout_s)
+    except queue.Empty:
+        return None
+
+
 def run_demo(
     stack: StackConfig,
     config_path: str | None,
@@ -115,7 +122,8 @@ def run_demo(
         assert launcher.hub is not None
         launcher.hub.subscribe(topics.EPISODE_SUMMARY.key(stack.robot), inbox.put)
         launcher.hub.subscribe(topics.EPISODE_EVENT.key(stack.robot), inbox.put)
-        launcher.hub.subscribe(topics.FILTER_DIAGNOSTICS.key(stack.robot), inbox.put)
+        diag_key = topics.FILTER_DIAGNOSTICS.key(stack.robot)
+        launcher.hub.subscribe(diag_key, inbox.put)
         latest_diag: filter_pb2.FilterDiagnostics | None = None
 
         def take_diag(d: Delivery) -> None:
@@ -131,11 +139,10 @@ def run_demo(
                 print(launcher.report(child), flush=True)
                 if child.service == "sim" or started is None:
                     return 1, None
-            try:
-                d = inbox.get(timeout=0.2)
-            except queue.Empty:
+            d = _next(inbox, 0.2)
+            if d is None:
                 continue
-            if d.key == topics.FILTER_DIAGNOSTICS.key(stack.robot):
+            if d.key == diag_key:
                 take_diag(d)
                 continue
             if d.key == topics.EPISODE_EVENT.key(stack.robot):
@@ -147,11 +154,8 @@ def run_demo(
             wall = time.monotonic() - (started or deadline - timeout_s)
             drain_until = time.monotonic() + 0.3  # diagnostics of the last ticks still in flight
             while time.monotonic() < drain_until:
-                try:
-                    late = inbox.get(timeout=0.05)
-                except queue.Empty:
-                    continue
-                if late.key == topics.FILTER_DIAGNOSTICS.key(stack.robot):
+                late = _next(inbox, 0.05)
+                if late is not None and late.key == diag_key:
                     take_diag(late)
             result = summary_dict(summary, stack, wall, filtered, latest_diag)
             code = 0

@@ -194,7 +194,7 @@ class FilterService:
         new_min = False
         if math.isfinite(diag.barrier_min_h):
             self.barrier_ticks += 1
-            new_min = not diag.barrier_min_h >= self.min_h_since_start
+            new_min = diag.barrier_min_h < self.min_h_since_start
             self.min_h_since_start = min(self.min_h_since_start, diag.barrier_min_h)
         changed = diag.status != self.last_status
         self.last_status = diag.status
