@@ -2,240 +2,479 @@
 
 Conventions shared by every kernel:
 
-- Grids are `wp.array3d(dtype=wp.float32)` of shape (nx, ny, nz), indexed [i, j, k].
-- `free` is `wp.array3d(dtype=wp.uint8)` of the same shape: 1 where the equation
-  is solved, 0 where u = 0 (Dirichlet). The outermost layer is never free, so a
-  free cell's six face neighbours are always in range.
+- Grids of shape (nx, ny, nz) are stored C-contiguous; the per-cell kernels take
+  the flat 1-D view (`array.flatten()`, index c = (i ny + j) nz + k) and reach
+  the six face neighbours at c -+ sx, c -+ sy, c -+ 1 with sx = ny nz, sy = nz.
+  A 1-D launch needs no index division, which is most of a 3-D launch's cost
+  for a stencil this small. The transfer kernels (restriction, prolongation,
+  coarsening) take 3-D views and 3-D launches.
+- `cell` is uint8 of the grid's shape: 0 where u = 0 (Dirichlet), otherwise
+  1 + (i + j + k) % 2, the cell's red-black colour plus one (RED = 1, BLACK = 2).
+  The outermost layer is never free, so a free cell's six neighbours are in range.
 - The operator is the positive definite A = -Laplacian on cells of edge s,
   written as a sum of differences, A u = sum_k (u - u_k) / s^2 over the six face
   neighbours (Dirichlet neighbours count as u_k = 0). The difference form keeps
   float32 residuals accurate: each u - u_k is nearly exact, where
   6 u - sum u_k would cancel. The Poisson safety function solves
   Laplacian(h) = f, i.e. A h = b with b = -f.
-- Scalars that must stay on the device (dot products, CG coefficients) are
-  1-element `wp.array(dtype=wp.float32)`, so a whole iteration can be captured
-  in a CUDA graph.
+- Scalars that must stay on the device (dot products, CG coefficients, the
+  loop condition) are 1-element arrays, float64 for sums, so a whole solve can
+  be captured in one CUDA graph. Dot products accumulate in float64.
 """
 
 from __future__ import annotations
 
 import warp as wp
 
+RED = 1
+BLACK = 2
+
+REDUCE_THREADS = 256  # threads of the second stage of a dot product
+
 
 @wp.func
-def neighbour_difference(u: wp.array3d(dtype=wp.float32), i: int, j: int, k: int) -> float:
-    """sum_k (u[i,j,k] - u_k) over the six face neighbours of a free cell (reads u, shape (nx, ny, nz))."""
-    c = u[i, j, k]
+def neighbour_difference(u: wp.array(dtype=wp.float32), c: int, sx: int, sy: int) -> float:
+    """sum_k (u[c] - u_k) over the six face neighbours of free cell c (u flat, float32)."""
+    v = u[c]
     return (
-        (c - u[i - 1, j, k])
-        + (c - u[i + 1, j, k])
-        + (c - u[i, j - 1, k])
-        + (c - u[i, j + 1, k])
-        + (c - u[i, j, k - 1])
-        + (c - u[i, j, k + 1])
+        (v - u[c - sx])
+        + (v - u[c + sx])
+        + (v - u[c - sy])
+        + (v - u[c + sy])
+        + (v - u[c - 1])
+        + (v - u[c + 1])
     )
 
 
-@wp.kernel
-def fill_masked(
-    value: float,
-    free: wp.array3d(dtype=wp.uint8),
-    out: wp.array3d(dtype=wp.float32),
-):
-    """out = value on free cells, 0 elsewhere. Launch dim = grid shape.
+@wp.func
+def neighbour_difference64(x: wp.array(dtype=wp.float64), c: int, sx: int, sy: int) -> wp.float64:
+    """sum_k (x[c] - x_k) over the six face neighbours of free cell c (x flat, float64)."""
+    v = x[c]
+    return (
+        (v - x[c - sx])
+        + (v - x[c + sx])
+        + (v - x[c - sy])
+        + (v - x[c + sy])
+        + (v - x[c - 1])
+        + (v - x[c + 1])
+    )
 
-    value: float32 scalar. free: uint8 (nx, ny, nz), read. out: float32 (nx, ny, nz), written.
-    """
+
+# ------------------------------------------------------------------ masks
+
+
+@wp.kernel
+def cells_from_boundary(boundary: wp.array3d(dtype=wp.uint8), cell: wp.array3d(dtype=wp.uint8)):
+    """cell = 0 where boundary is set, else 1 + (i + j + k) % 2 (cell may be boundary). Launch dim = shape."""
     i, j, k = wp.tid()
-    if free[i, j, k] != wp.uint8(0):
-        out[i, j, k] = value
+    if boundary[i, j, k] != wp.uint8(0):
+        cell[i, j, k] = wp.uint8(0)
     else:
-        out[i, j, k] = 0.0
+        cell[i, j, k] = wp.uint8(1 + (i + j + k) % 2)
+
+
+@wp.kernel
+def coarsen_cells(fine: wp.array3d(dtype=wp.uint8), coarse: wp.array3d(dtype=wp.uint8)):
+    """Coarse cell I (fine children 2I, 2I + 1 per axis) is free only if it is no wall and all 8 children
+    exist and are free; a free coarse cell gets its colour code. Launch dim = coarse shape."""
+    ci, cj, ck = wp.tid()
+    cx = coarse.shape[0]
+    cy = coarse.shape[1]
+    cz = coarse.shape[2]
+    free = ci > 0 and cj > 0 and ck > 0 and ci < cx - 1 and cj < cy - 1 and ck < cz - 1
+    complete = 2 * ci + 1 < fine.shape[0] and 2 * cj + 1 < fine.shape[1] and 2 * ck + 1 < fine.shape[2]
+    free = free and complete  # every index read below is in range
+    if free:
+        for a in range(2):
+            for b in range(2):
+                for c in range(2):
+                    if fine[2 * ci + a, 2 * cj + b, 2 * ck + c] == wp.uint8(0):
+                        free = False
+    if free:
+        coarse[ci, cj, ck] = wp.uint8(1 + (ci + cj + ck) % 2)
+    else:
+        coarse[ci, cj, ck] = wp.uint8(0)
+
+
+# ---------------------------------------------------------- per-cell maps
+
+
+@wp.kernel
+def fill_masked(value: float, cell: wp.array(dtype=wp.uint8), out: wp.array(dtype=wp.float32)):
+    """out = value on free cells, 0 elsewhere. Flat arrays; launch dim = cell count."""
+    c = wp.tid()
+    if cell[c] != wp.uint8(0):
+        out[c] = value
+    else:
+        out[c] = 0.0
 
 
 @wp.kernel
 def scale_masked(
-    src: wp.array3d(dtype=wp.float32),
+    src: wp.array(dtype=wp.float32),
     scale: float,
-    free: wp.array3d(dtype=wp.uint8),
-    out: wp.array3d(dtype=wp.float32),
+    cell: wp.array(dtype=wp.uint8),
+    out: wp.array(dtype=wp.float32),
 ):
-    """out = scale * src on free cells, 0 elsewhere (out may be src). Launch dim = grid shape.
-
-    src: float32 (nx, ny, nz), read. scale: float32 scalar. free: uint8 (nx, ny, nz), read.
-    out: float32 (nx, ny, nz), written.
-    """
-    i, j, k = wp.tid()
-    if free[i, j, k] != wp.uint8(0):
-        out[i, j, k] = scale * src[i, j, k]
+    """out = scale * src on free cells, 0 elsewhere (out may be src). Flat arrays; launch dim = cell count."""
+    c = wp.tid()
+    if cell[c] != wp.uint8(0):
+        out[c] = scale * src[c]
     else:
-        out[i, j, k] = 0.0
+        out[c] = 0.0
+
+
+@wp.kernel
+def widen(src: wp.array(dtype=wp.float32), out: wp.array(dtype=wp.float64)):
+    """out = float64(src). Flat arrays; launch dim = cell count."""
+    c = wp.tid()
+    out[c] = wp.float64(src[c])
+
+
+@wp.kernel
+def narrow(src: wp.array(dtype=wp.float64), out: wp.array(dtype=wp.float32)):
+    """out = float32(src), rounded to nearest. Flat arrays; launch dim = cell count."""
+    c = wp.tid()
+    out[c] = wp.float32(src[c])
 
 
 @wp.kernel
 def count_nonfinite(
-    u: wp.array3d(dtype=wp.float32),
-    free: wp.array3d(dtype=wp.uint8),
-    count: wp.array(dtype=wp.int32),
+    u: wp.array(dtype=wp.float32), cell: wp.array(dtype=wp.uint8), count: wp.array(dtype=wp.int32)
 ):
-    """count[0] += number of free cells where u is NaN or infinite. Launch dim = grid shape.
-
-    u: float32 (nx, ny, nz), read. free: uint8 (nx, ny, nz), read. count: int32 (1,), accumulated
-    (zero it first).
-    """
-    i, j, k = wp.tid()
-    if free[i, j, k] != wp.uint8(0) and not wp.isfinite(u[i, j, k]):
+    """count[0] += number of free cells where u is NaN or infinite (zero it first). Flat; dim = cell count."""
+    c = wp.tid()
+    if cell[c] != wp.uint8(0) and not wp.isfinite(u[c]):
         wp.atomic_add(count, 0, 1)
+
+
+# ------------------------------------------------------------- operators
 
 
 @wp.kernel
 def apply_operator(
-    u: wp.array3d(dtype=wp.float32),
-    free: wp.array3d(dtype=wp.uint8),
+    u: wp.array(dtype=wp.float32),
+    cell: wp.array(dtype=wp.uint8),
+    sx: int,
+    sy: int,
     inv_s2: float,
-    out: wp.array3d(dtype=wp.float32),
+    out: wp.array(dtype=wp.float32),
 ):
-    """out = A u = sum_k (u - u_k) / s^2 on free cells, 0 elsewhere. Launch dim = grid shape.
+    """out = A u = sum_k (u - u_k) / s^2 on free cells, 0 elsewhere (u 0 off the free cells; out is not u).
 
-    u: float32 (nx, ny, nz), read (0 on non-free cells). free: uint8 (nx, ny, nz), read.
-    inv_s2: float32 scalar 1 / s^2. out: float32 (nx, ny, nz), written (not u).
+    Flat arrays; sx = ny nz, sy = nz; inv_s2 = 1 / s^2. Launch dim = cell count.
     """
-    i, j, k = wp.tid()
-    if free[i, j, k] != wp.uint8(0):
-        out[i, j, k] = neighbour_difference(u, i, j, k) * inv_s2
+    c = wp.tid()
+    if cell[c] != wp.uint8(0):
+        out[c] = neighbour_difference(u, c, sx, sy) * inv_s2
     else:
-        out[i, j, k] = 0.0
+        out[c] = 0.0
 
 
 @wp.kernel
 def residual(
-    u: wp.array3d(dtype=wp.float32),
-    b: wp.array3d(dtype=wp.float32),
-    free: wp.array3d(dtype=wp.uint8),
+    u: wp.array(dtype=wp.float32),
+    b: wp.array(dtype=wp.float32),
+    cell: wp.array(dtype=wp.uint8),
+    sx: int,
+    sy: int,
     inv_s2: float,
-    out: wp.array3d(dtype=wp.float32),
+    out: wp.array(dtype=wp.float32),
 ):
-    """out = b - A u on free cells, 0 elsewhere. Launch dim = grid shape.
-
-    u: float32 (nx, ny, nz), read (0 on non-free cells). b: float32 (nx, ny, nz), read.
-    free: uint8 (nx, ny, nz), read. inv_s2: float32 scalar 1 / s^2. out: float32 (nx, ny, nz), written.
-    """
-    i, j, k = wp.tid()
-    if free[i, j, k] != wp.uint8(0):
-        out[i, j, k] = b[i, j, k] - neighbour_difference(u, i, j, k) * inv_s2
+    """out = b - A u on free cells, 0 elsewhere (u 0 off the free cells). Flat; launch dim = cell count."""
+    c = wp.tid()
+    if cell[c] != wp.uint8(0):
+        out[c] = b[c] - neighbour_difference(u, c, sx, sy) * inv_s2
     else:
-        out[i, j, k] = 0.0
+        out[c] = 0.0
+
+
+@wp.kernel
+def residual64(
+    x: wp.array(dtype=wp.float64),
+    b: wp.array(dtype=wp.float32),
+    cell: wp.array(dtype=wp.uint8),
+    sx: int,
+    sy: int,
+    inv_s2: wp.float64,
+    out: wp.array(dtype=wp.float32),
+):
+    """out = b - A x computed in float64 from the float64 iterate x, stored as float32; 0 off the free cells.
+
+    The float32 round-off of a float32 iterate bounds its residual at about
+    eps32 |h| / (s^2 |f|) per cell (~1e-4 at 1 cm); a float64 iterate removes
+    that floor. Flat arrays; launch dim = cell count.
+    """
+    c = wp.tid()
+    if cell[c] != wp.uint8(0):
+        out[c] = wp.float32(wp.float64(b[c]) - neighbour_difference64(x, c, sx, sy) * inv_s2)
+    else:
+        out[c] = 0.0
+
+
+# ------------------------------------------------------------ relaxation
+
+
+@wp.func
+def jacobi_value(
+    u: wp.array(dtype=wp.float32), b: wp.array(dtype=wp.float32), c: int, sx: int, sy: int, s2: float
+) -> float:
+    """One Jacobi update of free cell c: u + (s^2 b - sum_k (u - u_k)) / 6."""
+    return u[c] + (s2 * b[c] - neighbour_difference(u, c, sx, sy)) / 6.0
 
 
 @wp.kernel
 def jacobi_sweep(
-    u: wp.array3d(dtype=wp.float32),
-    b: wp.array3d(dtype=wp.float32),
-    free: wp.array3d(dtype=wp.uint8),
+    u: wp.array(dtype=wp.float32),
+    b: wp.array(dtype=wp.float32),
+    cell: wp.array(dtype=wp.uint8),
+    sx: int,
+    sy: int,
     s2: float,
-    out: wp.array3d(dtype=wp.float32),
+    out: wp.array(dtype=wp.float32),
 ):
     """One Jacobi sweep of A u = b: out = u + (s^2 b - sum_k (u - u_k)) / 6 on free cells, 0 elsewhere.
 
-    u: float32 (nx, ny, nz), read. b: float32 (nx, ny, nz), read. free: uint8 (nx, ny, nz), read.
-    s2: float32 scalar s^2. out: float32 (nx, ny, nz), written (a different array from u).
-    Launch dim = grid shape.
+    Flat arrays; out is a different array from u; s2 = s^2. Launch dim = cell count.
     """
-    i, j, k = wp.tid()
-    if free[i, j, k] != wp.uint8(0):
-        out[i, j, k] = u[i, j, k] + (s2 * b[i, j, k] - neighbour_difference(u, i, j, k)) / 6.0
+    c = wp.tid()
+    if cell[c] != wp.uint8(0):
+        out[c] = jacobi_value(u, b, c, sx, sy, s2)
     else:
-        out[i, j, k] = 0.0
+        out[c] = 0.0
+
+
+@wp.func
+def swept(
+    u: wp.array(dtype=wp.float32),
+    b: wp.array(dtype=wp.float32),
+    cell: wp.array(dtype=wp.uint8),
+    n: int,
+    sx: int,
+    sy: int,
+    s2: float,
+) -> float:
+    """The value one Jacobi sweep gives cell n (0 on Dirichlet cells)."""
+    if cell[n] == wp.uint8(0):
+        return 0.0
+    return jacobi_value(u, b, n, sx, sy, s2)
+
+
+@wp.kernel
+def jacobi_double_sweep(
+    u: wp.array(dtype=wp.float32),
+    b: wp.array(dtype=wp.float32),
+    cell: wp.array(dtype=wp.uint8),
+    sx: int,
+    sy: int,
+    s2: float,
+    out: wp.array(dtype=wp.float32),
+):
+    """Two Jacobi sweeps in one launch: each free cell recomputes its six neighbours' first-sweep values.
+
+    The same arithmetic as two `jacobi_sweep` launches (equal up to the
+    compiler's fused multiply-adds), with half the launches and half the
+    global-memory round trips. Flat arrays; out is not u. Launch dim = cell count.
+    """
+    c = wp.tid()
+    if cell[c] == wp.uint8(0):
+        out[c] = 0.0
+        return
+    v = swept(u, b, cell, c, sx, sy, s2)
+    d = (
+        (v - swept(u, b, cell, c - sx, sx, sy, s2))
+        + (v - swept(u, b, cell, c + sx, sx, sy, s2))
+        + (v - swept(u, b, cell, c - sy, sx, sy, s2))
+        + (v - swept(u, b, cell, c + sy, sx, sy, s2))
+        + (v - swept(u, b, cell, c - 1, sx, sy, s2))
+        + (v - swept(u, b, cell, c + 1, sx, sy, s2))
+    )
+    out[c] = v + (s2 * b[c] - d) / 6.0
 
 
 @wp.kernel
 def red_black_relax(
-    u: wp.array3d(dtype=wp.float32),
-    b: wp.array3d(dtype=wp.float32),
-    free: wp.array3d(dtype=wp.uint8),
+    u: wp.array(dtype=wp.float32),
+    b: wp.array(dtype=wp.float32),
+    cell: wp.array(dtype=wp.uint8),
+    sx: int,
+    sy: int,
     s2: float,
     omega: float,
     colour: int,
 ):
-    """Relax one colour of A u = b in place: u += omega (s^2 b - sum_k (u - u_k)) / 6.
+    """Relax one colour of A u = b in place: u += omega (s^2 b - sum_k (u - u_k)) / 6 where cell == colour.
 
-    Cells with (i + j + k) % 2 == colour and free are updated; their neighbours all have
-    the other colour, so the update is order-independent (Gauss-Seidel for omega = 1, SOR
-    otherwise). u: float32 (nx, ny, nz), read and written. b: float32 (nx, ny, nz), read.
-    free: uint8 (nx, ny, nz), read. s2: float32 scalar s^2. omega: float32 scalar.
-    colour: 0 or 1. Launch dim = grid shape.
+    Same-coloured cells never neighbour each other, so the update is
+    order-independent (Gauss-Seidel for omega = 1, SOR otherwise). colour:
+    RED or BLACK. Flat arrays; launch dim = cell count.
     """
-    i, j, k = wp.tid()
-    if (i + j + k) % 2 != colour:
+    c = wp.tid()
+    if int(cell[c]) != colour:
         return
-    if free[i, j, k] == wp.uint8(0):
-        return
-    u[i, j, k] = u[i, j, k] + omega * (s2 * b[i, j, k] - neighbour_difference(u, i, j, k)) / 6.0
+    u[c] = u[c] + omega * (s2 * b[c] - neighbour_difference(u, c, sx, sy)) / 6.0
 
 
 @wp.kernel
-def dot_rows(
-    a: wp.array3d(dtype=wp.float32),
-    b: wp.array3d(dtype=wp.float32),
+def red_relax_from_zero(
+    b: wp.array(dtype=wp.float32),
+    cell: wp.array(dtype=wp.uint8),
+    s2: float,
     out: wp.array(dtype=wp.float32),
 ):
-    """out[0] += sum over the grid of a * b; each thread sums one (i, j) row along k, then one atomic add.
+    """A red Gauss-Seidel pass from u = 0 (out is not read): out = s^2 b / 6 on red cells, 0 elsewhere.
 
-    a, b: float32 (nx, ny, nz), read. out: float32 (1,), accumulated (zero it first).
-    Launch dim = (nx, ny).
+    The same values as zeroing out and running `red_black_relax(RED)` with
+    omega = 1. Flat arrays; launch dim = cell count.
     """
-    i, j = wp.tid()
-    acc = wp.float32(0.0)
-    for k in range(a.shape[2]):
-        acc += a[i, j, k] * b[i, j, k]
+    c = wp.tid()
+    if int(cell[c]) == RED:
+        out[c] = (s2 * b[c]) / 6.0
+    else:
+        out[c] = 0.0
+
+
+@wp.kernel
+def coarsest_relax(
+    u: wp.array(dtype=wp.float32),
+    b: wp.array(dtype=wp.float32),
+    cell: wp.array(dtype=wp.uint8),
+    sx: int,
+    sy: int,
+    s2: float,
+    sweeps: int,
+):
+    """On one thread, from u = 0: `sweeps` red-then-black passes, then `sweeps` black-then-red passes.
+
+    The coarsest level has a handful of free cells, so one launch doing every
+    pass replaces 4 * sweeps launches; within a pass same-coloured cells are
+    independent, so the sequential order gives the parallel result. Flat
+    arrays; launch dim = 1.
+    """
+    n = u.shape[0]
+    for c in range(n):
+        u[c] = 0.0
+    for half in range(2):
+        for _s in range(sweeps):
+            for p in range(2):
+                colour = RED + p
+                if half == 1:
+                    colour = BLACK - p
+                for c in range(n):
+                    if int(cell[c]) == colour:
+                        u[c] = u[c] + (s2 * b[c] - neighbour_difference(u, c, sx, sy)) / 6.0
+
+
+# ----------------------------------------------------------------- sums
+
+
+@wp.kernel
+def dot_partial(
+    a: wp.array(dtype=wp.float32),
+    b: wp.array(dtype=wp.float32),
+    partial: wp.array(dtype=wp.float64),
+    out: wp.array(dtype=wp.float64),
+):
+    """partial[t] = sum of a * b (float64) over cells t, t + T, t + 2T, ... (T = len(partial)); out[0] = 0.
+
+    Neighbouring threads read neighbouring cells (coalesced). Thread 0 also
+    zeroes `sum_partials`' output, which runs after this launch, so a dot
+    product needs no memset (memsets are not allowed in every graph body).
+    Launch dim = T.
+    """
+    t = wp.tid()
+    if t == 0:
+        out[0] = wp.float64(0.0)
+    stride = partial.shape[0]
+    acc = wp.float64(0.0)
+    c = t
+    while c < a.shape[0]:
+        acc += wp.float64(a[c]) * wp.float64(b[c])
+        c += stride
+    partial[t] = acc
+
+
+@wp.kernel
+def sum_partials(partial: wp.array(dtype=wp.float64), out: wp.array(dtype=wp.float64)):
+    """out[0] += sum(partial): each of the REDUCE_THREADS threads sums a strided share, one atomic add each.
+
+    `dot_partial` zeroed out. Launch dim = REDUCE_THREADS.
+    """
+    t = wp.tid()
+    acc = wp.float64(0.0)
+    c = t
+    while c < partial.shape[0]:
+        acc += partial[c]
+        c += REDUCE_THREADS
     wp.atomic_add(out, 0, acc)
+
+
+# ------------------------------------------------------------------- CG
 
 
 @wp.kernel
 def cg_step_solution(
-    p: wp.array3d(dtype=wp.float32),
-    q: wp.array3d(dtype=wp.float32),
-    rz: wp.array(dtype=wp.float32),
-    pq: wp.array(dtype=wp.float32),
-    x: wp.array3d(dtype=wp.float32),
-    r: wp.array3d(dtype=wp.float32),
+    p: wp.array(dtype=wp.float32),
+    q: wp.array(dtype=wp.float32),
+    rz: wp.array(dtype=wp.float64),
+    pq: wp.array(dtype=wp.float64),
+    x: wp.array(dtype=wp.float64),
+    r: wp.array(dtype=wp.float32),
 ):
-    """CG update with alpha = rz / pq: x += alpha p, r -= alpha q (alpha = 0 if pq is 0).
+    """CG update with alpha = rz / pq: x += alpha p (float64), r -= alpha q (alpha = 0 if pq is 0).
 
-    p, q: float32 (nx, ny, nz), read (q = A p). rz, pq: float32 (1,), read.
-    x, r: float32 (nx, ny, nz), read and written. Launch dim = grid shape.
+    p, q (= A p), r: float32 flat; x: float64 flat; rz, pq: float64 (1,). Launch dim = cell count.
     """
-    i, j, k = wp.tid()
-    alpha = wp.float32(0.0)
-    if pq[0] != 0.0:
+    c = wp.tid()
+    alpha = wp.float64(0.0)
+    if pq[0] != wp.float64(0.0):
         alpha = rz[0] / pq[0]
-    x[i, j, k] = x[i, j, k] + alpha * p[i, j, k]
-    r[i, j, k] = r[i, j, k] - alpha * q[i, j, k]
+    x[c] = x[c] + alpha * wp.float64(p[c])
+    r[c] = wp.float32(wp.float64(r[c]) - alpha * wp.float64(q[c]))
 
 
 @wp.kernel
 def cg_step_direction(
-    z: wp.array3d(dtype=wp.float32),
-    rz_new: wp.array(dtype=wp.float32),
-    rz: wp.array(dtype=wp.float32),
-    p: wp.array3d(dtype=wp.float32),
+    z: wp.array(dtype=wp.float32),
+    rz_new: wp.array(dtype=wp.float64),
+    rz: wp.array(dtype=wp.float64),
+    p: wp.array(dtype=wp.float32),
 ):
-    """CG direction update with beta = rz_new / rz: p = z + beta p (beta = 0 if rz is 0).
-
-    z: float32 (nx, ny, nz), read. rz_new, rz: float32 (1,), read. p: float32 (nx, ny, nz),
-    read and written. Launch dim = grid shape.
-    """
-    i, j, k = wp.tid()
-    beta = wp.float32(0.0)
-    if rz[0] != 0.0:
+    """CG direction update with beta = rz_new / rz: p = z + beta p (0 if rz is 0). Launch dim = cells."""
+    c = wp.tid()
+    beta = wp.float64(0.0)
+    if rz[0] != wp.float64(0.0):
         beta = rz_new[0] / rz[0]
-    p[i, j, k] = z[i, j, k] + beta * p[i, j, k]
+    p[c] = wp.float32(wp.float64(z[c]) + beta * wp.float64(p[c]))
 
 
 @wp.kernel
-def copy_scalar(src: wp.array(dtype=wp.float32), dst: wp.array(dtype=wp.float32)):
-    """dst[0] = src[0]. src, dst: float32 (1,); src read, dst written. Launch dim = 1."""
+def copy_scalar(src: wp.array(dtype=wp.float64), dst: wp.array(dtype=wp.float64)):
+    """dst[0] = src[0]. Launch dim = 1."""
     dst[0] = src[0]
+
+
+@wp.kernel
+def cg_continue(
+    rr: wp.array(dtype=wp.float64),
+    bb: wp.array(dtype=wp.float64),
+    tolerance2: wp.float64,
+    count: int,
+    max_iterations: int,
+    iterations: wp.array(dtype=wp.int32),
+    flag: wp.array(dtype=wp.int32),
+):
+    """iterations[0] += count; flag[0] = 1 while rr > tolerance^2 bb and iterations < max_iterations, else 0.
+
+    A NaN rr gives 0 (the loop stops; the host sees the NaN). Launch dim = 1.
+    """
+    iterations[0] = iterations[0] + count
+    flag[0] = 0
+    if rr[0] > tolerance2 * bb[0] and iterations[0] < max_iterations:
+        flag[0] = 1
+
+
+# ------------------------------------------------------------- transfers
 
 
 @wp.func
@@ -257,18 +496,18 @@ def linear_weight(fine: int, coarse: int) -> float:
 @wp.kernel
 def restrict_full_weighting(
     fine: wp.array3d(dtype=wp.float32),
-    coarse_free: wp.array3d(dtype=wp.uint8),
+    coarse_cell: wp.array3d(dtype=wp.uint8),
     coarse: wp.array3d(dtype=wp.float32),
 ):
     """coarse = R fine, R = P^T / 8 (P the trilinear prolongation), on free coarse cells; 0 elsewhere.
 
     Along each axis coarse cell I gathers fine cells 2I-1, 2I, 2I+1, 2I+2 with weights
     1/4, 3/4, 3/4, 1/4; the product of the three weights over 8 gives R. fine: float32
-    (nx, ny, nz), read (0 on non-free fine cells). coarse_free: uint8 (cx, cy, cz), read.
+    (nx, ny, nz), read (0 on non-free fine cells). coarse_cell: uint8 (cx, cy, cz), read.
     coarse: float32 (cx, cy, cz), written. Launch dim = coarse shape.
     """
     ci, cj, ck = wp.tid()
-    if coarse_free[ci, cj, ck] == wp.uint8(0):
+    if coarse_cell[ci, cj, ck] == wp.uint8(0):
         coarse[ci, cj, ck] = 0.0
         return
     nx = fine.shape[0]
@@ -293,18 +532,18 @@ def restrict_full_weighting(
 @wp.kernel
 def prolong_add_trilinear(
     coarse: wp.array3d(dtype=wp.float32),
-    fine_free: wp.array3d(dtype=wp.uint8),
+    fine_cell: wp.array3d(dtype=wp.uint8),
     fine: wp.array3d(dtype=wp.float32),
 ):
     """fine += P coarse on free fine cells (P: cell-centred trilinear interpolation).
 
     Fine cell i interpolates coarse cells i // 2 (weight 3/4 per axis) and its neighbour
     i // 2 + (2 (i % 2) - 1) (weight 1/4); out-of-range coarse cells count as 0.
-    coarse: float32 (cx, cy, cz), read (0 on non-free coarse cells). fine_free: uint8
+    coarse: float32 (cx, cy, cz), read (0 on non-free coarse cells). fine_cell: uint8
     (nx, ny, nz), read. fine: float32 (nx, ny, nz), read and written. Launch dim = fine shape.
     """
     i, j, k = wp.tid()
-    if fine_free[i, j, k] == wp.uint8(0):
+    if fine_cell[i, j, k] == wp.uint8(0):
         return
     cx = coarse.shape[0]
     cy = coarse.shape[1]

@@ -80,7 +80,9 @@ def test_operator_and_transfer_kernels_match_numpy(device: str) -> None:
     u = rng.standard_normal(boundary.shape).astype(np.float32) * free
     wfree, wu = wp.array(free, dtype=wp.uint8, device=device), wp.array(u, device=device)
     out = wp.zeros(u.shape, dtype=wp.float32, device=device)
-    wp.launch(kernels.apply_operator, dim=u.shape, inputs=[wu, wfree, 100.0, out], device=device)
+    strides = (u.shape[1] * u.shape[2], u.shape[2])
+    inputs = [wu.flatten(), wfree.flatten(), *strides, 100.0, out.flatten()]
+    wp.launch(kernels.apply_operator, dim=u.size, inputs=inputs, device=device)
     nb = np.zeros_like(u, dtype=float)
     for axis in range(3):
         nb += np.roll(u, 1, axis) + np.roll(
@@ -142,6 +144,57 @@ def test_level_shapes_and_coarse_boundary() -> None:
     boundary[4, 4, 4] = True
     coarse = coarsen_boundary(boundary, (5, 5, 5))
     assert coarse[2, 2, 2] and not coarse[1, 1, 1] and coarse[0].all() and coarse[-1].all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_device_coarsening_matches_the_host_reference(device: str) -> None:
+    boundary = build_domain(np.random.default_rng(5).random((17, 12, 9)) < 0.1, 0.1, 0.0).boundary
+    fine = wp.zeros(boundary.shape, dtype=wp.uint8, device=device)
+    fine.assign(boundary.view(np.uint8))
+    wp.launch(kernels.cells_from_boundary, dim=boundary.shape, inputs=[fine, fine], device=device)
+    colour = 1 + np.indices(boundary.shape).sum(0) % 2
+    np.testing.assert_array_equal(fine.numpy(), np.where(boundary, 0, colour))
+    for shape in level_shapes(boundary.shape, 3)[1:]:
+        coarse = wp.zeros(shape, dtype=wp.uint8, device=device)
+        wp.launch(kernels.coarsen_cells, dim=shape, inputs=[fine, coarse], device=device)
+        boundary = coarsen_boundary(boundary, shape)
+        colour = 1 + np.indices(shape).sum(0) % 2
+        np.testing.assert_array_equal(coarse.numpy(), np.where(boundary, 0, colour))
+        fine = coarse
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_double_sweep_equals_two_sweeps(device: str, sphere_domain: Domain) -> None:
+    shape = sphere_domain.shape
+    cell = wp.zeros(shape, dtype=wp.uint8, device=device)
+    cell.assign(sphere_domain.boundary.view(np.uint8))
+    wp.launch(kernels.cells_from_boundary, dim=shape, inputs=[cell, cell], device=device)
+    rng = np.random.default_rng(2)
+    u = wp.array((rng.random(shape) * sphere_domain.free).astype(np.float32), device=device)
+    b = wp.array(rng.random(shape).astype(np.float32), device=device)
+    one, two, both = (wp.zeros(shape, dtype=wp.float32, device=device) for _ in range(3))
+    args = [b.flatten(), cell.flatten(), shape[1] * shape[2], shape[2], 4e-4]
+    n = sphere_domain.boundary.size
+    wp.launch(kernels.jacobi_sweep, dim=n, inputs=[u.flatten(), *args, one.flatten()], device=device)
+    wp.launch(kernels.jacobi_sweep, dim=n, inputs=[one.flatten(), *args, two.flatten()], device=device)
+    wp.launch(kernels.jacobi_double_sweep, dim=n, inputs=[u.flatten(), *args, both.flatten()], device=device)
+    assert np.abs(two.numpy() - u.numpy()).max() > 1e-3  # the sweeps do change u
+    np.testing.assert_allclose(both.numpy(), two.numpy(), rtol=0, atol=2e-7)
+
+
+def test_multigrid_has_no_float32_residual_floor() -> None:
+    """The float64 iterate reaches residuals a float32 iterate cannot (about 1e-4 at 1 cm here)."""
+    occ = _sphere(41, (20, 20, 20), 6.0)
+    domain = build_domain(occ, 0.01, 0.02)
+    A = _laplacian(domain)
+    direct = np.zeros(domain.shape)
+    direct[domain.free] = spla.spsolve(A.tocsc(), np.full(A.shape[0], -1.0))
+    sol = make_solver("multigrid", PoissonConfig(tolerance=1e-8), "cpu").solve(domain, -1.0)
+    assert sol.converged and sol.relative_residual <= 1e-8
+    # h is the float64 iterate rounded: within a few float32 ulps of the exact discrete solution.
+    np.testing.assert_allclose(sol.numpy(), direct, rtol=0, atol=4 * np.spacing(np.float32(direct.max())))
+    rounded = _residual64(domain, direct.astype(np.float32), -1.0)
+    assert rounded > 1e-6  # the float32 rounding alone leaves this residual
 
 
 # ---------------------------------------------------------------- accuracy

@@ -22,6 +22,8 @@ from services.poisson.config import PoissonConfig
 from services.poisson.domain import Domain
 from vlpsa.errors import SolverError
 
+PARTIAL_SUMS = 32768  # first-stage partial sums of a dot product (threads of `dot_partial`)
+
 Shape = tuple[int, int, int]
 
 
@@ -35,8 +37,10 @@ class FieldSolution:
             (the solver's buffers are reused by the next solve).
         iterations: sweeps (jacobi, sor) or CG iterations (multigrid) done;
             0 when the start already met the tolerance.
-        relative_residual: ||f - L h||_2 / ||f||_2 over the free cells of the
-            returned h, recomputed from it on the device in float32.
+        relative_residual: ||f - L h||_2 / ||f||_2 over the free cells,
+            recomputed on the device from the final iterate (float32 for
+            jacobi and sor; multigrid iterates in float64 and `h` is that
+            iterate rounded to float32, within half an ulp of it).
         converged: relative_residual <= the configured tolerance.
         solve_ms: wall time of `solve()`, device work included.
         device: the Warp device, e.g. "cpu" or "cuda:0".
@@ -77,6 +81,7 @@ class FieldSolver(abc.ABC):
         self._shape: Shape | None = None
         self._spacing: float | None = None
         self._graphs: dict[Any, Any] = {}
+        self.use_graphs = True  # False launches kernel by kernel on CUDA too (for profiling)
         wp.load_module(kernels, device=self._device)
 
     @property
@@ -92,16 +97,28 @@ class FieldSolver(abc.ABC):
         return wp.zeros(shape, dtype=dtype, device=self._device)
 
     def _allocate(self, shape: Shape) -> None:
-        """All buffers for grids of `shape`; called only when the shape changes."""
+        """All buffers for grids of `shape`; called only when the shape changes.
+
+        Grids are 3-D arrays; the per-cell kernels use their flat views (`_flat`).
+        """
         self._shape = shape
+        self._n = shape[0] * shape[1] * shape[2]
+        self._sx, self._sy = shape[1] * shape[2], shape[2]
         self._graphs = {}
-        self._free = self._zeros(shape, wp.uint8)
+        self._cell = self._zeros(shape, wp.uint8)
         self._u = self._zeros(shape)
         self._b = self._zeros(shape)
         self._r = self._zeros(shape)
-        self._dot = wp.zeros(1, dtype=wp.float32, device=self._device)
-        self._count = wp.zeros(1, dtype=wp.int32, device=self._device)
+        self._partial = self._zeros((min(self._n, PARTIAL_SUMS),), wp.float64)
+        self._dot = self._zeros((1,), wp.float64)
+        self._bb = self._zeros((1,), wp.float64)
+        self._count = self._zeros((1,), wp.int32)
         self._allocate_method(shape)
+
+    @staticmethod
+    def _flat(a: wp.array) -> wp.array:
+        """The 1-D view of a contiguous grid (no copy)."""
+        return a.flatten()
 
     @abc.abstractmethod
     def _allocate_method(self, shape: Shape) -> None:
@@ -115,14 +132,25 @@ class FieldSolver(abc.ABC):
     def _launch(self, kernel: Any, dim: Any, inputs: list[Any]) -> None:
         wp.launch(kernel, dim=dim, inputs=inputs, device=self._device)
 
+    def _cells(self, inputs: list[Any]) -> list[Any]:
+        """Flat views for the grids in `inputs` (other values pass through)."""
+        return [self._flat(a) if isinstance(a, wp.array) and a.ndim == 3 else a for a in inputs]
+
+    def _launch_cells(self, kernel: Any, inputs: list[Any]) -> None:
+        """A per-cell kernel over the flat views of the grids in `inputs`, one thread a cell."""
+        self._launch(kernel, self._n, self._cells(inputs))
+
     def _dot_into(self, a: wp.array, b: wp.array, out: wp.array) -> None:
-        """out[0] = sum(a * b) (launches only: capturable)."""
-        out.zero_()
-        self._launch(kernels.dot_rows, a.shape[:2], [a, b, out])
+        """out[0] = sum(a * b) in float64 over two equal-shaped float32 grids (launches only: capturable)."""
+        partial = self._partial if a.size >= self._partial.size else self._partial[: a.size]
+        self._launch(kernels.dot_partial, partial.size, [self._flat(a), self._flat(b), partial, out])
+        self._launch(kernels.sum_partials, kernels.REDUCE_THREADS, [partial, out])
 
     def _residual_norm_into(self, u: wp.array, out: wp.array) -> None:
         """self._r = b - A u and out[0] = ||self._r||^2 on the finest grid (capturable)."""
-        self._launch(kernels.residual, self._shape, [u, self._b, self._free, self._inv_s2, self._r])
+        self._launch_cells(
+            kernels.residual, [u, self._b, self._cell, self._sx, self._sy, self._inv_s2, self._r]
+        )
         self._dot_into(self._r, self._r, out)
 
     def _read(self, scalar: wp.array) -> float:
@@ -133,7 +161,7 @@ class FieldSolver(abc.ABC):
 
     def _run(self, key: Any, body: Callable[[], None]) -> None:
         """Run `body` (launches only); on CUDA capture it once as a graph per key and replay it."""
-        if not self._device.is_cuda:
+        if not (self._device.is_cuda and self.use_graphs):
             body()
             return
         graph = self._graphs.get(key)
@@ -146,7 +174,7 @@ class FieldSolver(abc.ABC):
 
     def _count_nonfinite(self, u: wp.array) -> int:
         self._count.zero_()
-        self._launch(kernels.count_nonfinite, self._shape, [u, self._free, self._count])
+        self._launch_cells(kernels.count_nonfinite, [u, self._cell, self._count])
         return int(self._count.numpy()[0])
 
     # ------------------------------------------------------------------ inputs
@@ -156,10 +184,10 @@ class FieldSolver(abc.ABC):
             value = float(forcing)
             if not math.isfinite(value):
                 raise ValueError(f"forcing must be finite, got {forcing!r}")
-            self._launch(kernels.fill_masked, shape, [-value, self._free, self._b])
+            self._launch_cells(kernels.fill_masked, [-value, self._cell, self._b])
             return
         self._assign(self._b, forcing, "forcing must be a float or an array", shape)
-        self._launch(kernels.scale_masked, shape, [self._b, -1.0, self._free, self._b])
+        self._launch_cells(kernels.scale_masked, [self._b, -1.0, self._cell, self._b])
         if self._count_nonfinite(self._b):
             raise ValueError("forcing must be finite on the free cells")
 
@@ -182,7 +210,7 @@ class FieldSolver(abc.ABC):
             self._u.zero_()
             return
         self._assign(self._u, warm_start, "warm_start must be an array", shape)
-        self._launch(kernels.scale_masked, shape, [self._u, 1.0, self._free, self._u])
+        self._launch_cells(kernels.scale_masked, [self._u, 1.0, self._cell, self._u])
         if self._count_nonfinite(self._u):
             raise ValueError("warm_start must be finite on the free cells")
 
@@ -225,15 +253,14 @@ class FieldSolver(abc.ABC):
             self._spacing = spacing
         self._s2 = spacing * spacing
         self._inv_s2 = 1.0 / self._s2
-        free = ~boundary
-        n_free = int(np.count_nonzero(free))
-        self._free.assign(free.astype(np.uint8))
-        self._upload_masks(free)
+        self._load_cells(boundary)
         self._load_forcing(forcing, shape)
         self._load_warm_start(warm_start, shape)
-        self._dot_into(self._b, self._b, self._dot)
-        self._b_norm = math.sqrt(max(self._read(self._dot), 0.0))
-        if n_free == 0 or self._b_norm == 0.0:
+        self._dot_into(self._b, self._b, self._bb)
+        self._b_norm = math.sqrt(max(self._read(self._bb), 0.0))
+        empty = False
+        if self._b_norm == 0.0:  # no free cell, or f = 0 on all of them
+            empty = bool(boundary.all())
             self._u.zero_()
             iterations, relative = 0, 0.0
         else:
@@ -251,8 +278,14 @@ class FieldSolver(abc.ABC):
             converged=relative <= self._config.tolerance,
             solve_ms=1e3 * (time.perf_counter() - started),
             device=self.device,
-            empty=n_free == 0,
+            empty=empty,
         )
 
-    def _upload_masks(self, free: np.ndarray) -> None:  # noqa: B027 - an optional hook
-        """Hook for solvers with more grids than the finest (multigrid); `free` is the finest mask."""
+    def _load_cells(self, boundary: np.ndarray) -> None:
+        """self._cell from the host's boundary mask: one upload, the colour codes made on the device."""
+        self._cell.assign(np.ascontiguousarray(boundary).view(np.uint8))
+        self._launch(kernels.cells_from_boundary, self._shape, [self._cell, self._cell])
+        self._coarsen_cells()
+
+    def _coarsen_cells(self) -> None:  # noqa: B027 - an optional hook
+        """Hook for solvers with coarser grids (multigrid): derive their cells from self._cell."""

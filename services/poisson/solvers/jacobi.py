@@ -13,8 +13,12 @@ class JacobiSolver(FieldSolver):
     """`config.jacobi_sweeps` Jacobi sweeps, h <- h + (s^2 b - sum_k (h - h_k)) / 6, then the residual.
 
     The sweep count is fixed (the paper uses 100 from zero); `converged` only
-    reports whether that happened to reach `config.tolerance`. On CUDA all the
-    sweeps and the residual are one captured graph.
+    reports whether that happened to reach `config.tolerance`. On CUDA the
+    sweeps run two per launch (`kernels.jacobi_double_sweep`, the same
+    arithmetic with half the launches and memory traffic; one single sweep
+    when the count is odd), and all of them plus the residual are one
+    captured graph. On the CPU, where the kernel is compute-bound, one sweep
+    per launch is cheaper.
     """
 
     name = "jacobi"
@@ -24,8 +28,10 @@ class JacobiSolver(FieldSolver):
 
     def _sweeps(self) -> None:
         a, b = self._u, self._u2
-        for _ in range(self._config.jacobi_sweeps):
-            self._launch(kernels.jacobi_sweep, self._shape, [a, self._b, self._free, self._s2, b])
+        sweeps = self._config.jacobi_sweeps
+        pairs, odd = divmod(sweeps, 2) if self._device.is_cuda else (0, sweeps)
+        for kernel in [kernels.jacobi_double_sweep] * pairs + [kernels.jacobi_sweep] * odd:
+            self._launch_cells(kernel, [a, self._b, self._cell, self._sx, self._sy, self._s2, b])
             a, b = b, a
         if a is not self._u:
             wp.copy(self._u, a)

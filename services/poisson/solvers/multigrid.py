@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import warp as wp
 
@@ -21,7 +23,10 @@ def level_shapes(shape: Shape, coarsest_size: int) -> list[Shape]:
 
 
 def coarsen_boundary(boundary: np.ndarray, coarse_shape: Shape) -> np.ndarray:
-    """Coarse cell I (fine children 2I, 2I+1 per axis) is boundary if any child is, or it is a wall."""
+    """Coarse cell I (fine children 2I, 2I+1 per axis) is boundary if any child is, or it is a wall.
+
+    The host reference of `kernels.coarsen_cells`, which the solver runs.
+    """
     cx, cy, cz = coarse_shape
     padded = np.ones((2 * cx, 2 * cy, 2 * cz), dtype=bool)  # a missing child counts as boundary
     nx, ny, nz = boundary.shape
@@ -37,127 +42,138 @@ class MultigridSolver(FieldSolver):
     """MGPCG: CG on A h = b (A = -Laplacian, b = -f), preconditioned by one V-cycle per iteration.
 
     The hierarchy coarsens by 2 (`level_shapes`); a coarse cell is Dirichlet if
-    any of its fine children is (`coarsen_boundary`), and each level uses the
-    7-point operator at its own spacing. The V-cycle: `mg_smoothing_sweeps`
-    red-then-black Gauss-Seidel sweeps, the residual restricted by full
-    weighting R = P^T / 8 (P cell-centred trilinear), the coarser V-cycle from
-    0, the correction prolonged by P, then as many black-then-red sweeps; the
-    coarsest level does `mg_coarsest_sweeps` red-black then as many black-red
-    sweeps. Each part is the adjoint of its mirror, so the preconditioner is
-    symmetric and CG applies. CG stops when the recursively updated residual
-    meets `config.tolerance`; the true residual is then recomputed and, if it
-    does not meet it, CG restarts from there. On CUDA the two halves of a CG
-    iteration are captured graphs; the host reads one float per iteration.
+    any of its fine children is (`coarsen_boundary`, run on the device), and
+    each level uses the 7-point operator at its own spacing. The V-cycle:
+    `mg_smoothing_sweeps` red-then-black Gauss-Seidel sweeps from 0, the
+    residual restricted by full weighting R = P^T / 8 (P cell-centred
+    trilinear), the coarser V-cycle, the correction prolonged by P, then as
+    many black-then-red sweeps; the coarsest level does `mg_coarsest_sweeps`
+    red-black then as many black-red sweeps in one single-thread launch. Each
+    part is the adjoint of its mirror, so the preconditioner is symmetric and
+    CG applies.
+
+    The iterate x is float64 (the V-cycle and CG vectors are float32, sums
+    float64), so the residual has no float32 floor. CG stops when the
+    recursively updated residual meets `config.tolerance`; the true residual
+    of x is then recomputed and, if it does not meet it, CG restarts from x.
+    The stopping test runs on the device (`kernels.cg_continue` and
+    `wp.capture_while`), so on CUDA a whole solve is one captured graph and
+    the host reads two numbers at its end.
     """
 
     name = "multigrid"
 
     def _allocate_method(self, shape: Shape) -> None:
         self._shapes = level_shapes(shape, self._config.mg_coarsest_size)
+        self._x = self._zeros(shape, wp.float64)
         self._z = self._zeros(shape)
         self._p = self._zeros(shape)
         self._q = self._zeros(shape)
-        self._frees = [self._free] + [self._zeros(s, wp.uint8) for s in self._shapes[1:]]
+        self._level_cells = [self._cell] + [self._zeros(s, wp.uint8) for s in self._shapes[1:]]
         self._rhs = [self._r] + [self._zeros(s) for s in self._shapes[1:]]
         self._zs = [self._z] + [self._zeros(s) for s in self._shapes[1:]]
         self._tmp = [self._zeros(s) for s in self._shapes[:-1]]
-        self._rz = self._scalar()
-        self._rz_new = self._scalar()
-        self._pq = self._scalar()
+        self._rz = self._zeros((1,), wp.float64)
+        self._rz_new = self._zeros((1,), wp.float64)
+        self._pq = self._zeros((1,), wp.float64)
+        self._iterations = self._zeros((1,), wp.int32)
+        self._flag = self._zeros((1,), wp.int32)
 
-    def _scalar(self):
-        return self._zeros((1,))
-
-    def _upload_masks(self, free: np.ndarray) -> None:
-        boundary = ~free
+    def _coarsen_cells(self) -> None:
         for level in range(1, len(self._shapes)):
-            boundary = coarsen_boundary(boundary, self._shapes[level])
-            self._frees[level].assign((~boundary).astype(np.uint8))
+            cells = [self._level_cells[level - 1], self._level_cells[level]]
+            self._launch(kernels.coarsen_cells, self._shapes[level], cells)
 
     # ------------------------------------------------------------- V-cycle
-    def _relax(self, level: int, colours: tuple[int, int], sweeps: int, s2: float) -> None:
+    def _launch_level(self, kernel: object, level: int, inputs: list[object]) -> None:
+        """A per-cell kernel over the flat views of level `level`'s grids in `inputs`."""
+        nx, ny, nz = self._shapes[level]
+        self._launch(kernel, nx * ny * nz, self._cells(inputs))
+
+    def _strides(self, level: int) -> tuple[int, int]:
+        _, ny, nz = self._shapes[level]
+        return ny * nz, nz
+
+    def _relax(self, level: int, colours: tuple[int, ...], sweeps: int, s2: float) -> None:
+        sx, sy = self._strides(level)
+        grids = [self._zs[level], self._rhs[level], self._level_cells[level], sx, sy, s2, 1.0]
         for _ in range(sweeps):
             for colour in colours:
-                self._launch(
-                    kernels.red_black_relax,
-                    self._shapes[level],
-                    [self._zs[level], self._rhs[level], self._frees[level], s2, 1.0, colour],
-                )
+                self._launch_level(kernels.red_black_relax, level, [*grids, colour])
 
     def _vcycle(self, level: int) -> None:
         """zs[level] ~= A_level^-1 rhs[level] (launches only)."""
         cfg = self._config
         s2 = self._s2 * 4.0**level
-        self._zs[level].zero_()
+        sx, sy = self._strides(level)
+        z, rhs, cells = self._zs[level], self._rhs[level], self._level_cells[level]
         if level == len(self._shapes) - 1:
-            self._relax(level, (0, 1), cfg.mg_coarsest_sweeps, s2)
-            self._relax(level, (1, 0), cfg.mg_coarsest_sweeps, s2)
+            inputs = [self._flat(z), self._flat(rhs), self._flat(cells), sx, sy, s2, cfg.mg_coarsest_sweeps]
+            self._launch(kernels.coarsest_relax, 1, inputs)
             return
-        self._relax(level, (0, 1), cfg.mg_smoothing_sweeps, s2)
-        self._launch(
-            kernels.residual,
-            self._shapes[level],
-            [self._zs[level], self._rhs[level], self._frees[level], 1.0 / s2, self._tmp[level]],
-        )
-        self._launch(
-            kernels.restrict_full_weighting,
-            self._shapes[level + 1],
-            [self._tmp[level], self._frees[level + 1], self._rhs[level + 1]],
-        )
-        self._vcycle(level + 1)
-        self._launch(
-            kernels.prolong_add_trilinear,
-            self._shapes[level],
-            [self._zs[level + 1], self._frees[level], self._zs[level]],
-        )
-        self._relax(level, (1, 0), cfg.mg_smoothing_sweeps, s2)
+        self._launch_level(kernels.red_relax_from_zero, level, [rhs, cells, s2, z])
+        self._relax(level, (kernels.BLACK,), 1, s2)
+        self._relax(level, (kernels.RED, kernels.BLACK), cfg.mg_smoothing_sweeps - 1, s2)
+        self._launch_level(kernels.residual, level, [z, rhs, cells, sx, sy, 1.0 / s2, self._tmp[level]])
+        coarse = level + 1
+        inputs = [self._tmp[level], self._level_cells[coarse], self._rhs[coarse]]
+        self._launch(kernels.restrict_full_weighting, self._shapes[coarse], inputs)
+        self._vcycle(coarse)
+        self._launch(kernels.prolong_add_trilinear, self._shapes[level], [self._zs[coarse], cells, z])
+        self._relax(level, (kernels.BLACK, kernels.RED), cfg.mg_smoothing_sweeps, s2)
 
     # ------------------------------------------------------------------ CG
     def _check(self) -> None:
-        """r = b - A x, dot = ||r||^2."""
-        self._residual_norm_into(self._u, self._dot)
+        """r = b - A x (float64 arithmetic), dot = ||r||^2."""
+        inputs = [self._x, self._b, self._cell, self._sx, self._sy, wp.float64(self._inv_s2), self._r]
+        self._launch_cells(kernels.residual64, inputs)
+        self._dot_into(self._r, self._r, self._dot)
 
     def _step(self) -> None:
         """q = A p; alpha = rz / (p.q); x += alpha p; r -= alpha q; dot = ||r||^2."""
-        self._launch(kernels.apply_operator, self._shape, [self._p, self._free, self._inv_s2, self._q])
-        self._dot_into(self._p, self._q, self._pq)
-        self._launch(
-            kernels.cg_step_solution, self._shape, [self._p, self._q, self._rz, self._pq, self._u, self._r]
+        self._launch_cells(
+            kernels.apply_operator, [self._p, self._cell, self._sx, self._sy, self._inv_s2, self._q]
         )
+        self._dot_into(self._p, self._q, self._pq)
+        inputs = [self._p, self._q, self._rz, self._pq, self._x, self._r]
+        self._launch_cells(kernels.cg_step_solution, inputs)
         self._dot_into(self._r, self._r, self._dot)
 
     def _precondition(self) -> None:
         """z = M r; rz_new = r.z; p = z + (rz_new / rz) p (p = z when rz = 0); rz = rz_new."""
         self._vcycle(0)
         self._dot_into(self._r, self._z, self._rz_new)
-        self._launch(kernels.cg_step_direction, self._shape, [self._z, self._rz_new, self._rz, self._p])
+        self._launch_cells(kernels.cg_step_direction, [self._z, self._rz_new, self._rz, self._p])
         self._launch(kernels.copy_scalar, 1, [self._rz_new, self._rz])
 
-    def _restart(self) -> None:
+    def _continue(self, count: int) -> None:
+        """flag = 1 while the residual in self._dot is above the tolerance and iterations remain."""
+        cfg = self._config
+        inputs = [self._dot, self._bb, wp.float64(cfg.tolerance**2), count, cfg.max_iterations]
+        self._launch(kernels.cg_continue, 1, [*inputs, self._iterations, self._flag])
+
+    def _body(self) -> None:
+        self._precondition()
+        self._step()
+        self._continue(1)
+
+    def _cycle(self) -> None:
+        """CG from x (a fresh start: r = b - A x, p = z), iterating on the device while the flag says so."""
+        self._check()
         self._rz.zero_()
-        self._run("precondition", self._precondition)
+        self._continue(0)
+        wp.capture_while(self._flag, self._body)
+        self._check()  # the true residual of x
 
     def _iterate(self, domain: Domain) -> tuple[int, float]:
         cfg = self._config
-        self._run("check", self._check)
-        relative = self._relative(self._read(self._dot))
-        iterations = 0
-        if relative <= cfg.tolerance:
-            return iterations, relative
-        self._restart()
-        while iterations < cfg.max_iterations:
-            self._run("step", self._step)
-            iterations += 1
+        self._iterations.zero_()
+        self._launch_cells(kernels.widen, [self._u, self._x])
+        while True:
+            self._run("cycle", self._cycle)
             relative = self._relative(self._read(self._dot))
-            if not np.isfinite(relative):
-                return iterations, relative
-            if relative <= cfg.tolerance:
-                self._run("check", self._check)  # the true residual of x
-                relative = self._relative(self._read(self._dot))
-                if relative <= cfg.tolerance:
-                    return iterations, relative
-                self._restart()
-                continue
-            self._run("precondition", self._precondition)
-        self._run("check", self._check)
-        return iterations, self._relative(self._read(self._dot))
+            iterations = int(self._iterations.numpy()[0])
+            if relative <= cfg.tolerance or iterations >= cfg.max_iterations or not math.isfinite(relative):
+                break
+        self._launch_cells(kernels.narrow, [self._x, self._u])
+        return iterations, relative

@@ -24,9 +24,9 @@ class SorSolver(FieldSolver):
     def _block(self, sweeps: int) -> None:
         omega = self._config.omega
         for _ in range(sweeps):
-            for colour in (0, 1):
-                inputs = [self._u, self._b, self._free, self._s2, omega, colour]
-                self._launch(kernels.red_black_relax, self._shape, inputs)
+            for colour in (kernels.RED, kernels.BLACK):
+                inputs = [self._u, self._b, self._cell, self._sx, self._sy, self._s2, omega, colour]
+                self._launch_cells(kernels.red_black_relax, inputs)
         self._residual_norm_into(self._u, self._dot)
 
     def _iterate(self, domain: Domain) -> tuple[int, float]:
