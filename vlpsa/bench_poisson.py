@@ -205,7 +205,7 @@ def main(args: argparse.Namespace) -> int:
     wp.config.quiet = True
     wp.init()
     device = args.device
-    max_cells = args.max_cells if args.max_cells else (240**3 if device.startswith("cuda") else 120**3)
+    max_cells = args.max_cells if args.max_cells else (480**3 if device.startswith("cuda") else 120**3)
     sizes = args.sizes or list(PAPER_SIZES)
     print(
         f"vlpsa bench poisson: device {wp.get_device(device)}, workspace {WORKSPACE_M} m, "
@@ -222,7 +222,14 @@ def main(args: argparse.Namespace) -> int:
             report["skipped"][str(n)] = reason
             print(f"{n}^3 ({100 * WORKSPACE_M / n:.2f} cm): skipped, {reason}")
             continue
-        rows = _single(args, n)
+        try:
+            rows = _single(args, n)
+        except (MemoryError, RuntimeError) as exc:  # Warp reports a failed device allocation as RuntimeError
+            if "memory" not in str(exc).lower() and not isinstance(exc, MemoryError):
+                raise
+            report["skipped"][str(n)] = f"out of memory: {exc}"
+            print(f"{n}^3 ({100 * WORKSPACE_M / n:.2f} cm): skipped, out of memory ({exc})")
+            continue
         report["single"][str(n)] = rows
         print("\n".join(_row(f"{n}^3 {100 * WORKSPACE_M / n:.2f} cm", rows)))
     if not args.no_dual:
@@ -243,7 +250,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="write the results as JSON to this file")
     p.add_argument("--sizes", type=int, nargs="*", default=None, help=f"grid sizes N (default {PAPER_SIZES})")
     p.add_argument(
-        "--max-cells", type=int, default=None, help="skip grids above this (default 120^3 cpu, 240^3 cuda)"
+        "--max-cells", type=int, default=None, help="skip grids above this (default 120^3 cpu, 480^3 cuda)"
     )
     p.add_argument("--repeats", type=int, default=20, help="timed solves per case after warm-up")
     p.add_argument("--warmup", type=int, default=2)

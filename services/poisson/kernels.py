@@ -29,8 +29,6 @@ import warp as wp
 RED = 1
 BLACK = 2
 
-REDUCE_THREADS = 256  # threads of the second stage of a dot product
-
 
 @wp.func
 def neighbour_difference(u: wp.array(dtype=wp.float32), c: int, sx: int, sy: int) -> float:
@@ -189,29 +187,6 @@ def residual(
         out[c] = 0.0
 
 
-@wp.kernel
-def residual64(
-    x: wp.array(dtype=wp.float64),
-    b: wp.array(dtype=wp.float32),
-    cell: wp.array(dtype=wp.uint8),
-    sx: int,
-    sy: int,
-    inv_s2: wp.float64,
-    out: wp.array(dtype=wp.float32),
-):
-    """out = b - A x computed in float64 from the float64 iterate x, stored as float32; 0 off the free cells.
-
-    The float32 round-off of a float32 iterate bounds its residual at about
-    eps32 |h| / (s^2 |f|) per cell (~1e-4 at 1 cm); a float64 iterate removes
-    that floor. Flat arrays; launch dim = cell count.
-    """
-    c = wp.tid()
-    if cell[c] != wp.uint8(0):
-        out[c] = wp.float32(wp.float64(b[c]) - neighbour_difference64(x, c, sx, sy) * inv_s2)
-    else:
-        out[c] = 0.0
-
-
 # ------------------------------------------------------------ relaxation
 
 
@@ -366,47 +341,96 @@ def coarsest_relax(
 
 
 # ----------------------------------------------------------------- sums
+#
+# Reductions are tiled launches (`wp.launch_tiled(kernel, [blocks], block_dim=B)`):
+# lane l of block k covers cells k B CELLS_PER_THREAD + l + m B, m < CELLS_PER_THREAD
+# (neighbouring lanes read neighbouring cells), sums in float64, and the block
+# adds its `wp.tile_sum` to the 1-element output with one atomic. B is 1 on the
+# CPU (Warp's CPU tiles are one lane wide unless enabled).
+
+CELLS_PER_THREAD = 8
+
+
+@wp.func
+def tiled_cell(block: int, lane: int, m: int) -> int:
+    """The m-th cell of lane `lane` of block `block` in a tiled reduction."""
+    width = wp.block_dim()
+    return block * width * CELLS_PER_THREAD + lane + m * width
 
 
 @wp.kernel
-def dot_partial(
-    a: wp.array(dtype=wp.float32),
-    b: wp.array(dtype=wp.float32),
-    partial: wp.array(dtype=wp.float64),
-    out: wp.array(dtype=wp.float64),
+def zero_scalars(a: wp.array(dtype=wp.float64), b: wp.array(dtype=wp.float64), c: wp.array(dtype=wp.float64)):
+    """a[0] = b[0] = c[0] = 0 (a kernel, not a memset, so it may sit in any graph body). Launch dim = 1."""
+    a[0] = wp.float64(0.0)
+    b[0] = wp.float64(0.0)
+    c[0] = wp.float64(0.0)
+
+
+@wp.kernel
+def dot(a: wp.array(dtype=wp.float32), b: wp.array(dtype=wp.float32), out: wp.array(dtype=wp.float64)):
+    """out[0] += sum(a * b) in float64 over flat arrays (zero out first). Tiled launch."""
+    block, lane = wp.tid()
+    acc = wp.float64(0.0)
+    for m in range(CELLS_PER_THREAD):
+        c = tiled_cell(block, lane, m)
+        if c < a.shape[0]:
+            acc += wp.float64(a[c]) * wp.float64(b[c])
+    wp.tile_atomic_add(out, wp.tile_sum(wp.tile(acc)))
+
+
+@wp.kernel
+def operator_dot(
+    p: wp.array(dtype=wp.float32),
+    cell: wp.array(dtype=wp.uint8),
+    sx: int,
+    sy: int,
+    inv_s2: float,
+    q: wp.array(dtype=wp.float32),
+    pq: wp.array(dtype=wp.float64),
 ):
-    """partial[t] = sum of a * b (float64) over cells t, t + T, t + 2T, ... (T = len(partial)); out[0] = 0.
-
-    Neighbouring threads read neighbouring cells (coalesced). Thread 0 also
-    zeroes `sum_partials`' output, which runs after this launch, so a dot
-    product needs no memset (memsets are not allowed in every graph body).
-    Launch dim = T.
-    """
-    t = wp.tid()
-    if t == 0:
-        out[0] = wp.float64(0.0)
-    stride = partial.shape[0]
+    """q = A p (0 off the free cells) and pq[0] += p . q in float64 (zero pq first). Flat; tiled launch."""
+    block, lane = wp.tid()
     acc = wp.float64(0.0)
-    c = t
-    while c < a.shape[0]:
-        acc += wp.float64(a[c]) * wp.float64(b[c])
-        c += stride
-    partial[t] = acc
+    for m in range(CELLS_PER_THREAD):
+        c = tiled_cell(block, lane, m)
+        if c < p.shape[0]:
+            v = wp.float32(0.0)
+            if cell[c] != wp.uint8(0):
+                v = neighbour_difference(p, c, sx, sy) * inv_s2
+            q[c] = v
+            acc += wp.float64(p[c]) * wp.float64(v)
+    wp.tile_atomic_add(pq, wp.tile_sum(wp.tile(acc)))
 
 
 @wp.kernel
-def sum_partials(partial: wp.array(dtype=wp.float64), out: wp.array(dtype=wp.float64)):
-    """out[0] += sum(partial): each of the REDUCE_THREADS threads sums a strided share, one atomic add each.
+def residual64_norm(
+    x: wp.array(dtype=wp.float64),
+    b: wp.array(dtype=wp.float32),
+    cell: wp.array(dtype=wp.uint8),
+    sx: int,
+    sy: int,
+    inv_s2: wp.float64,
+    r: wp.array(dtype=wp.float32),
+    rr: wp.array(dtype=wp.float64),
+):
+    """r = b - A x computed in float64 from the float64 iterate x, stored as float32 (0 off the free cells),
+    and rr[0] += ||b - A x||^2 in float64 (zero rr first). Flat; tiled launch.
 
-    `dot_partial` zeroed out. Launch dim = REDUCE_THREADS.
+    The float32 round-off of a float32 iterate bounds its residual at about
+    eps32 |h| / (s^2 |f|) per cell (~1e-4 at 1 cm); a float64 iterate removes
+    that floor.
     """
-    t = wp.tid()
+    block, lane = wp.tid()
     acc = wp.float64(0.0)
-    c = t
-    while c < partial.shape[0]:
-        acc += partial[c]
-        c += REDUCE_THREADS
-    wp.atomic_add(out, 0, acc)
+    for m in range(CELLS_PER_THREAD):
+        c = tiled_cell(block, lane, m)
+        if c < x.shape[0]:
+            v = wp.float64(0.0)
+            if cell[c] != wp.uint8(0):
+                v = wp.float64(b[c]) - neighbour_difference64(x, c, sx, sy) * inv_s2
+            r[c] = wp.float32(v)
+            acc += v * v
+    wp.tile_atomic_add(rr, wp.tile_sum(wp.tile(acc)))
 
 
 # ------------------------------------------------------------------- CG
@@ -420,17 +444,25 @@ def cg_step_solution(
     pq: wp.array(dtype=wp.float64),
     x: wp.array(dtype=wp.float64),
     r: wp.array(dtype=wp.float32),
+    rr: wp.array(dtype=wp.float64),
 ):
-    """CG update with alpha = rz / pq: x += alpha p (float64), r -= alpha q (alpha = 0 if pq is 0).
+    """CG update with alpha = rz / pq (0 if pq is 0): x += alpha p (float64), r -= alpha q, rr[0] += ||r||^2.
 
-    p, q (= A p), r: float32 flat; x: float64 flat; rz, pq: float64 (1,). Launch dim = cell count.
+    p, q (= A p), r: float32 flat; x: float64 flat; rz, pq, rr: float64 (1,), rr zeroed first. Tiled launch.
     """
-    c = wp.tid()
+    block, lane = wp.tid()
     alpha = wp.float64(0.0)
     if pq[0] != wp.float64(0.0):
         alpha = rz[0] / pq[0]
-    x[c] = x[c] + alpha * wp.float64(p[c])
-    r[c] = wp.float32(wp.float64(r[c]) - alpha * wp.float64(q[c]))
+    acc = wp.float64(0.0)
+    for m in range(CELLS_PER_THREAD):
+        c = tiled_cell(block, lane, m)
+        if c < p.shape[0]:
+            x[c] = x[c] + alpha * wp.float64(p[c])
+            v = wp.float32(wp.float64(r[c]) - alpha * wp.float64(q[c]))
+            r[c] = v
+            acc += wp.float64(v) * wp.float64(v)
+    wp.tile_atomic_add(rr, wp.tile_sum(wp.tile(acc)))
 
 
 @wp.kernel
@@ -449,12 +481,6 @@ def cg_step_direction(
 
 
 @wp.kernel
-def copy_scalar(src: wp.array(dtype=wp.float64), dst: wp.array(dtype=wp.float64)):
-    """dst[0] = src[0]. Launch dim = 1."""
-    dst[0] = src[0]
-
-
-@wp.kernel
 def cg_continue(
     rr: wp.array(dtype=wp.float64),
     bb: wp.array(dtype=wp.float64),
@@ -463,15 +489,22 @@ def cg_continue(
     max_iterations: int,
     iterations: wp.array(dtype=wp.int32),
     flag: wp.array(dtype=wp.int32),
+    rz_new: wp.array(dtype=wp.float64),
+    rz: wp.array(dtype=wp.float64),
+    pq: wp.array(dtype=wp.float64),
 ):
-    """iterations[0] += count; flag[0] = 1 while rr > tolerance^2 bb and iterations < max_iterations, else 0.
-
-    A NaN rr gives 0 (the loop stops; the host sees the NaN). Launch dim = 1.
+    """Ends a CG iteration: iterations[0] += count; flag[0] = 1 while rr > tolerance^2 bb > 0 and
+    iterations < max_iterations, else 0 (a NaN rr gives 0: the loop stops, the host sees the NaN);
+    then rz = rz_new and the next iteration's sums rz_new, pq, rr are zeroed. Launch dim = 1.
     """
     iterations[0] = iterations[0] + count
     flag[0] = 0
-    if rr[0] > tolerance2 * bb[0] and iterations[0] < max_iterations:
+    if rr[0] > tolerance2 * bb[0] and bb[0] > wp.float64(0.0) and iterations[0] < max_iterations:
         flag[0] = 1
+    rz[0] = rz_new[0]
+    rz_new[0] = wp.float64(0.0)
+    pq[0] = wp.float64(0.0)
+    rr[0] = wp.float64(0.0)
 
 
 # ------------------------------------------------------------- transfers

@@ -22,7 +22,8 @@ from services.poisson.config import PoissonConfig
 from services.poisson.domain import Domain
 from vlpsa.errors import SolverError
 
-PARTIAL_SUMS = 32768  # first-stage partial sums of a dot product (threads of `dot_partial`)
+TILE_WIDTH = 256  # CUDA threads per block of the tiled reductions
+
 
 Shape = tuple[int, int, int]
 
@@ -109,7 +110,6 @@ class FieldSolver(abc.ABC):
         self._u = self._zeros(shape)
         self._b = self._zeros(shape)
         self._r = self._zeros(shape)
-        self._partial = self._zeros((min(self._n, PARTIAL_SUMS),), wp.float64)
         self._dot = self._zeros((1,), wp.float64)
         self._bb = self._zeros((1,), wp.float64)
         self._count = self._zeros((1,), wp.int32)
@@ -140,11 +140,18 @@ class FieldSolver(abc.ABC):
         """A per-cell kernel over the flat views of the grids in `inputs`, one thread a cell."""
         self._launch(kernel, self._n, self._cells(inputs))
 
+    def _launch_tiled(self, kernel: Any, inputs: list[Any]) -> None:
+        """A tiled reduction kernel over every cell (see `kernels.tiled_cell`), grids as flat views."""
+        width = TILE_WIDTH if self._device.is_cuda else 1
+        blocks = -(-self._n // (width * kernels.CELLS_PER_THREAD))
+        wp.launch_tiled(
+            kernel, dim=[blocks], inputs=self._cells(inputs), block_dim=width, device=self._device
+        )
+
     def _dot_into(self, a: wp.array, b: wp.array, out: wp.array) -> None:
-        """out[0] = sum(a * b) in float64 over two equal-shaped float32 grids (launches only: capturable)."""
-        partial = self._partial if a.size >= self._partial.size else self._partial[: a.size]
-        self._launch(kernels.dot_partial, partial.size, [self._flat(a), self._flat(b), partial, out])
-        self._launch(kernels.sum_partials, kernels.REDUCE_THREADS, [partial, out])
+        """out[0] = sum(a * b) in float64 over two grids of the finest shape (launches only: capturable)."""
+        self._launch(kernels.zero_scalars, 1, [out, out, out])
+        self._launch_tiled(kernels.dot, [a, b, out])
 
     def _residual_norm_into(self, u: wp.array, out: wp.array) -> None:
         """self._r = b - A u and out[0] = ||self._r||^2 on the finest grid (capturable)."""

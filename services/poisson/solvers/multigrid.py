@@ -125,43 +125,44 @@ class MultigridSolver(FieldSolver):
     # ------------------------------------------------------------------ CG
     def _check(self) -> None:
         """r = b - A x (float64 arithmetic), dot = ||r||^2."""
-        inputs = [self._x, self._b, self._cell, self._sx, self._sy, wp.float64(self._inv_s2), self._r]
-        self._launch_cells(kernels.residual64, inputs)
-        self._dot_into(self._r, self._r, self._dot)
-
-    def _step(self) -> None:
-        """q = A p; alpha = rz / (p.q); x += alpha p; r -= alpha q; dot = ||r||^2."""
-        self._launch_cells(
-            kernels.apply_operator, [self._p, self._cell, self._sx, self._sy, self._inv_s2, self._q]
-        )
-        self._dot_into(self._p, self._q, self._pq)
-        inputs = [self._p, self._q, self._rz, self._pq, self._x, self._r]
-        self._launch_cells(kernels.cg_step_solution, inputs)
-        self._dot_into(self._r, self._r, self._dot)
-
-    def _precondition(self) -> None:
-        """z = M r; rz_new = r.z; p = z + (rz_new / rz) p (p = z when rz = 0); rz = rz_new."""
-        self._vcycle(0)
-        self._dot_into(self._r, self._z, self._rz_new)
-        self._launch_cells(kernels.cg_step_direction, [self._z, self._rz_new, self._rz, self._p])
-        self._launch(kernels.copy_scalar, 1, [self._rz_new, self._rz])
+        self._launch(kernels.zero_scalars, 1, [self._dot, self._dot, self._dot])
+        inputs = [
+            self._x,
+            self._b,
+            self._cell,
+            self._sx,
+            self._sy,
+            wp.float64(self._inv_s2),
+            self._r,
+            self._dot,
+        ]
+        self._launch_tiled(kernels.residual64_norm, inputs)
 
     def _continue(self, count: int) -> None:
-        """flag = 1 while the residual in self._dot is above the tolerance and iterations remain."""
+        """flag = 1 while ||r||^2 (self._dot) is above the tolerance and iterations remain; rz = rz_new;
+        zeroes the next iteration's sums."""
         cfg = self._config
         inputs = [self._dot, self._bb, wp.float64(cfg.tolerance**2), count, cfg.max_iterations]
-        self._launch(kernels.cg_continue, 1, [*inputs, self._iterations, self._flag])
+        sums = [self._rz_new, self._rz, self._pq]
+        self._launch(kernels.cg_continue, 1, [*inputs, self._iterations, self._flag, *sums])
 
     def _body(self) -> None:
-        self._precondition()
-        self._step()
+        """One PCG iteration: z = M r; rz_new = r.z; p = z + (rz_new / rz) p; q = A p; alpha = rz_new / p.q;
+        x += alpha p; r -= alpha q; dot = ||r||^2; then the stopping test."""
+        self._vcycle(0)
+        self._launch_tiled(kernels.dot, [self._r, self._z, self._rz_new])
+        self._launch_cells(kernels.cg_step_direction, [self._z, self._rz_new, self._rz, self._p])
+        inputs = [self._p, self._cell, self._sx, self._sy, self._inv_s2, self._q, self._pq]
+        self._launch_tiled(kernels.operator_dot, inputs)
+        inputs = [self._p, self._q, self._rz_new, self._pq, self._x, self._r, self._dot]
+        self._launch_tiled(kernels.cg_step_solution, inputs)
         self._continue(1)
 
     def _cycle(self) -> None:
         """CG from x (a fresh start: r = b - A x, p = z), iterating on the device while the flag says so."""
+        self._launch(kernels.zero_scalars, 1, [self._rz_new, self._rz, self._pq])
         self._check()
-        self._rz.zero_()
-        self._continue(0)
+        self._continue(0)  # rz = rz_new = 0, so the first direction is p = z
         wp.capture_while(self._flag, self._body)
         self._check()  # the true residual of x
 
