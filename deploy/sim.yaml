@@ -19,7 +19,7 @@ sim:
   core:
     scene: pick_place_clutter
     seed: 0
-    episode_timeout_s: 12.0    # the scripted plan takes about 7.4 s
+    episode_timeout_s: 20.0    # the plan takes 7.4 s unhindered, 10-13 s when the barrier slows or holds the arm
   depth_rate_hz: 15.0         # 2 cameras x 320x240, software GL here; 30 Hz on a GPU box
   lidar_rate_hz: 10.0
 
@@ -28,6 +28,7 @@ policy:
     backend: scripted
     scripted:
       carry_height_m: 0.2    # TCP 0.22 m above the table: the held cube meets the scene's post
+      leg_timeout_s: 5.0     # a knot not reached 5 s past its nominal time fails the plan (logged)
   rate_hz: 10.0
 
 filter:
@@ -35,23 +36,37 @@ filter:
     field_max_age_s: 0.25    # depth at 15 Hz -> occupancy -> field at 20 Hz: ages reach ~0.15 s
     qp:
       backend: daqp
+    tracking:
+      slack_weight: 1.0      # a cheap CLF slack: the barrier may hold the arm off the policy's path
     barrier:
-      enabled: false         # the robot's surface samples against the dual field (--no-filter: off)
+      enabled: true          # the robot's surface samples against the dual field (--no-filter: off)
+      # The field's latency (50-150 ms) is budgeted by the filter node, which predicts each
+      # field to the age it has when the next one comes with its own dh/dt (min(dh/dt, 0)):
+      # the ball (0.35 m/s) lowers h ahead of it. A constant stale margin grows with the
+      # age inside a field's life, faster than a held-back sample can retreat (min h < 0 at
+      # fr3_link5 in the grasp descent with 0.01), and at 0.0625 it closes the free space around
+      # the cube (the fingers stop 8 cm above it).
+      stale_margin_per_s: 0.0
 
 perception:
   core:
-    resolution_m: 0.04       # 38^3 cells over the 1.5 m cube; 2 cm fits this CPU, 1 cm wants a GPU
+    resolution_m: 0.02       # 75^3 cells over the 1.5 m cube: the free space by the cube and bin is cells wide
     backend: warp
     device: cpu
+  targets:
+    pick_margin_m: 0.06      # the cleared box around the cube: room for the open fingers (8 cm)
+    place_margin_m: 0.02     # the bin's floor, so the cube can be set down inside its walls
   publish_rate_hz: 20.0
 
 poisson:
   rate_hz: 20.0
   device: cpu
   core:
-    method: multigrid        # converged to 1e-4 in a few ms on this CPU for the 4 cm grid
+    method: multigrid        # converged to 1e-4 warm-started on this CPU
   grid:
-    coarsen_factor: 2        # 8 cm coarse level over the 4 cm perception grid; 4 cm window
+    coarsen_factor: 2        # 4 cm coarse level over the 2 cm perception grid; 2 cm window
+    fine_min_corner_m: [0.27, -0.43, -0.05]   # the fine window holds the cube, the post and the bin
+    fine_size_m: [0.48, 0.88, 0.44]
 
 recorder:
   output_dir: runs/latest

@@ -71,13 +71,29 @@ def diagnostics_pb(diag: FilterDiagnostics, rejected: int) -> filter_pb2.FilterD
     return msg
 
 
-def grid_field_from_level(level: DecodedLevel, device: str = "cpu") -> GridField:
-    """A decoded SafetyField level as a float32 GridField on `device` (dh/dt zeros if not sent)."""
+def predicted_h(h: np.ndarray, dh_dt: np.ndarray | None, horizon_s: float) -> np.ndarray:
+    """h (float32) lowered where the field falls: h + min(dh/dt, 0) * horizon_s; h itself without dh/dt.
+
+    The field is used from its arrival until the next one, when it is `horizon_s`
+    old; where an obstacle approaches (dh/dt < 0) its h by then is about this
+    much lower. Rises are not extrapolated (a receding obstacle may stop).
+    """
+    out = np.array(h, dtype=np.float32)
+    if dh_dt is not None and horizon_s > 0.0:
+        out += np.float32(horizon_s) * np.minimum(np.asarray(dh_dt, dtype=np.float32), np.float32(0.0))
+    return out
+
+
+def grid_field_from_level(level: DecodedLevel, device: str = "cpu", horizon_s: float = 0.0) -> GridField:
+    """A decoded SafetyField level as a float32 GridField on `device` (dh/dt zeros if not sent).
+
+    h is `predicted_h(h, dh/dt, horizon_s)`: the level as it will be `horizon_s` after its stamp.
+    """
     import warp as wp
 
     from services.poisson.queries import GridField
 
-    h = np.ascontiguousarray(level.h.values, dtype=np.float32)
+    h = np.ascontiguousarray(predicted_h(level.h.values, level.dh_dt, horizon_s))
     dh_dt = np.zeros_like(h) if level.dh_dt is None else np.ascontiguousarray(level.dh_dt, dtype=np.float32)
     return GridField(
         h=wp.array(h, dtype=wp.float32, device=device),
@@ -98,6 +114,7 @@ class FilterService:
         self.node = Node("filter", bus, robot=stack.robot, clock=stack.clock, config=to_dict(self.cfg))
         self.chunk: ActionChunk | None = None
         self.field_stamp_s: float | None = None
+        self.field_arrival_s: float | None = None
         self.gripper_closed: bool | None = None
         self.gripper_width_m: float | None = None
         self.ticks = 0
@@ -115,15 +132,35 @@ class FilterService:
         self.chunk = chunk_from_msg(msg)  # type: ignore[arg-type]
 
     def _on_field(self, msg: field_pb2.SafetyField) -> None:
+        """Store the field, predicted to the age it will have when the next one comes (`horizon_s`).
+
+        That age is its age now plus the last interval between arrivals, at most
+        `field_max_age_s` (an older field is not used): the field's own dh/dt
+        then budgets the latency of perception -> Poisson -> filter for the
+        obstacles it sees moving.
+        """
         if not msg.levels:
             raise ValueError("safety field without levels")
+        stamp = stamp_to_s(msg.levels[0].grid.stamp)
         barrier = self.filter.field_barrier
         if barrier is not None:  # decode before taking the stamp: a bad field leaves the old one in place
             from services.poisson.codec import field_from_msg
 
             levels = field_from_msg(msg)
-            barrier.set_field([grid_field_from_level(level) for level in levels], [lv.gap for lv in levels])
-        self.field_stamp_s = stamp_to_s(msg.levels[0].grid.stamp)
+            horizon = self._horizon_s(stamp)
+            fields = [grid_field_from_level(level, horizon_s=horizon) for level in levels]
+            barrier.set_field(fields, [lv.gap for lv in levels])
+        self.field_stamp_s = stamp
+        self.field_arrival_s = self.node.now_s
+
+    def _horizon_s(self, stamp_s: float) -> float:
+        now = self.node.now_s
+        if not (math.isfinite(now) and math.isfinite(stamp_s)):
+            return 0.0
+        interval = 0.0 if self.field_arrival_s is None else max(now - self.field_arrival_s, 0.0)
+        horizon = max(now - stamp_s, 0.0) + interval
+        max_age = self.cfg.core.field_max_age_s
+        return horizon if max_age is None else min(horizon, max_age)
 
     def _on_grasp(self, msg: filter_pb2.GraspEvent) -> None:
         """Grasp-triggered sample injection: attach (grasp) or drop (release) the held object's samples.

@@ -25,6 +25,10 @@ class ScriptedConfig:
 
     Heights are relative (m); speeds are Cartesian TCP speeds (m/s) along
     straight segments; dwell times (s) hold the pose while the gripper acts.
+    The plan is closed-loop on progress: a leg ends once its nominal duration
+    has passed and the measured TCP is within the leg's tolerance of its
+    target; a leg still unfinished `leg_timeout_s` past its nominal duration
+    ends the episode's plan as a failure (the TCP is then held where it is).
 
     Attributes:
         horizon: T, actions per chunk.
@@ -37,6 +41,10 @@ class ScriptedConfig:
         approach_speed_m_s: speed of the two final descents (to grasp, to place).
         grasp_dwell_s: wait after closing the gripper.
         release_dwell_s: wait after opening the gripper.
+        grasp_tolerance_m: how close the TCP must be to the grasp pose before the gripper closes.
+        place_tolerance_m: how close to the place pose before the gripper opens.
+        via_tolerance_m: how close to every other knot (pre-grasp, lift, carry, retreat).
+        leg_timeout_s: how long past its nominal duration a leg may take before the plan fails.
     """
 
     horizon: int = 16
@@ -49,12 +57,24 @@ class ScriptedConfig:
     approach_speed_m_s: float = 0.25
     grasp_dwell_s: float = 0.6
     release_dwell_s: float = 0.6
+    grasp_tolerance_m: float = 0.01
+    place_tolerance_m: float = 0.02
+    via_tolerance_m: float = 0.03
+    leg_timeout_s: float = 5.0
 
     def __post_init__(self) -> None:
         owner = type(self).__name__
         if not (isinstance(self.horizon, int) and self.horizon >= 1):
             raise ConfigError(f"{owner}.horizon must be an int >= 1, got {self.horizon!r}")
-        for name in ("dt_s", "speed_m_s", "approach_speed_m_s"):
+        for name in (
+            "dt_s",
+            "speed_m_s",
+            "approach_speed_m_s",
+            "grasp_tolerance_m",
+            "place_tolerance_m",
+            "via_tolerance_m",
+            "leg_timeout_s",
+        ):
             _require_positive(owner, name, getattr(self, name))
         for name in (
             "approach_height_m",

@@ -2,7 +2,11 @@
 
 Like a VLA trained without obstacles, it ignores the scene: it flies straight
 lines between a few task waypoints and emits EE_POSE_ABS chunks
-`[x, y, z, qw, qx, qy, qz, gripper]` (gripper 1 = closed).
+`[x, y, z, qw, qx, qy, qz, gripper]` (gripper 1 = closed). Like a VLA, which
+re-plans from each observation, it is closed-loop on progress: it moves on to
+the next waypoint only once the measured TCP has reached the current one, so
+a safety filter that slows or diverts the arm delays the plan instead of
+making the gripper close in mid-air.
 """
 
 from __future__ import annotations
@@ -27,16 +31,19 @@ _TIME_SLACK_S = 1e-9
 
 @dataclass(frozen=True, kw_only=True)
 class Waypoint:
-    """A plan knot: the TCP reaches `position` (3,) m at `time_s` after plan start.
+    """A plan knot: the TCP reaches `position` (3,) m at `time_s` after plan start (nominally).
 
-    Position is linear in time between knots; `gripper` is a step, held from
-    this knot's time until the next knot's.
+    Position is linear in time between knots; `gripper` is a step, commanded
+    once this knot is reached. `tolerance_m` is how close the measured TCP must
+    come to `position` for the knot to count as reached; None for a dwell knot
+    (and the start), which is reached when its time has passed.
     """
 
     name: str
     time_s: float
     position: np.ndarray
     gripper: float
+    tolerance_m: float | None = None
 
 
 def top_down_quat(yaw_rad: float) -> np.ndarray:
@@ -86,29 +93,26 @@ def build_plan(start: Pose, task: TaskSpec, config: ScriptedConfig) -> tuple[Way
     carry_z = obj[2] + config.carry_height_m
     place_z = place[2] + config.place_clearance_m
     fast, slow = config.speed_m_s, config.approach_speed_m_s
-    # (name, position, speed of the move into it or None for a dwell, dwell s, gripper)
-    legs: list[tuple[str, np.ndarray, float | None, float, float]] = [
-        ("pre_grasp", obj + np.array([0.0, 0.0, config.approach_height_m]), fast, 0.0, GRIPPER_OPEN),
-        ("grasp", obj.copy(), slow, 0.0, GRIPPER_CLOSED),
-        ("grasped", obj.copy(), None, config.grasp_dwell_s, GRIPPER_CLOSED),
-        ("lift", np.array([obj[0], obj[1], carry_z]), fast, 0.0, GRIPPER_CLOSED),
-        ("above_place", np.array([place[0], place[1], carry_z]), fast, 0.0, GRIPPER_CLOSED),
-        ("place", np.array([place[0], place[1], place_z]), slow, 0.0, GRIPPER_OPEN),
-        ("released", np.array([place[0], place[1], place_z]), None, config.release_dwell_s, GRIPPER_OPEN),
-        (
-            "retreat",
-            np.array([place[0], place[1], place_z + config.retreat_height_m]),
-            fast,
-            0.0,
-            GRIPPER_OPEN,
-        ),
+    via, grasp_tol, place_tol = config.via_tolerance_m, config.grasp_tolerance_m, config.place_tolerance_m
+    above_obj = obj + np.array([0.0, 0.0, config.approach_height_m])
+    place_at = np.array([place[0], place[1], place_z])
+    # (name, position, speed of the move into it or None for a dwell, dwell s, gripper, tolerance)
+    legs: list[tuple[str, np.ndarray, float | None, float, float, float | None]] = [
+        ("pre_grasp", above_obj, fast, 0.0, GRIPPER_OPEN, via),
+        ("grasp", obj.copy(), slow, 0.0, GRIPPER_CLOSED, grasp_tol),
+        ("grasped", obj.copy(), None, config.grasp_dwell_s, GRIPPER_CLOSED, None),
+        ("lift", np.array([obj[0], obj[1], carry_z]), fast, 0.0, GRIPPER_CLOSED, via),
+        ("above_place", np.array([place[0], place[1], carry_z]), fast, 0.0, GRIPPER_CLOSED, via),
+        ("place", place_at, slow, 0.0, GRIPPER_OPEN, place_tol),
+        ("released", place_at.copy(), None, config.release_dwell_s, GRIPPER_OPEN, None),
+        ("retreat", place_at + np.array([0.0, 0.0, config.retreat_height_m]), fast, 0.0, GRIPPER_OPEN, via),
     ]
     here = np.asarray(start.position, dtype=float).copy()
     t = 0.0
     knots = [Waypoint(name="start", time_s=0.0, position=here, gripper=GRIPPER_OPEN)]
-    for name, target, speed, dwell_s, gripper in legs:
+    for name, target, speed, dwell_s, gripper, tolerance in legs:
         t += dwell_s if speed is None else float(np.linalg.norm(target - here)) / speed
-        knots.append(Waypoint(name=name, time_s=t, position=target, gripper=gripper))
+        knots.append(Waypoint(name=name, time_s=t, position=target, gripper=gripper, tolerance_m=tolerance))
         here = target
     return tuple(knots)
 
@@ -133,13 +137,25 @@ def sample_plan(knots: tuple[Waypoint, ...], times_s: np.ndarray) -> tuple[np.nd
 
 
 class ScriptedPickPlace(PolicyBackend):
-    """Registry name "scripted": replays `build_plan()` at the caller's clock.
+    """Registry name "scripted": follows `build_plan()` leg by leg, closed-loop on progress.
 
     The plan is built at the first `act()` after `reset()`, from
-    `obs.tcp_pose` and the task, with plan time 0 at that `obs.time_s`. Each
-    `act(obs)` returns the plan sampled at `obs.time_s + dt_s * (0..T-1)`
-    with one constant top-down orientation (`grasp_yaw`). The orientation is
-    not blended from the start pose: the first chunk already commands it.
+    `obs.tcp_pose` and the task. Leg k runs from knot k-1 to knot k; its
+    reference moves along the straight segment at the plan's speed from the
+    observation at which the leg began, then holds knot k. Leg k ends at the
+    first observation at which its nominal duration has passed and knot k is
+    reached (`Waypoint.tolerance_m` of the measured TCP); the next leg starts
+    there. The gripper command is that of the last knot reached, so it closes
+    only once the TCP is at the grasp and opens only at the place.
+
+    A leg not finished `leg_timeout_s` past its nominal duration fails the
+    plan: `failure` says which knot and how far the TCP was, it is logged as
+    an error, and every later chunk holds the TCP where it was at that moment
+    with the gripper as it was (a held object is not dropped).
+
+    Each chunk samples this reference at `obs.time_s + dt_s * (0..T-1)` with
+    one constant top-down orientation (`grasp_yaw`), commanded from the first
+    chunk on (it is not blended from the start pose).
     """
 
     def __init__(self, config: ScriptedConfig | None = None) -> None:
@@ -147,6 +163,10 @@ class ScriptedPickPlace(PolicyBackend):
         self._task: TaskSpec | None = None
         self._plan: tuple[Waypoint, ...] | None = None
         self._plan_start_s = 0.0
+        self._leg = 1
+        self._leg_start_s = 0.0
+        self._hold: np.ndarray | None = None
+        self._failure: str | None = None
         self._quat = top_down_quat(0.0)
 
     @property
@@ -157,38 +177,42 @@ class ScriptedPickPlace(PolicyBackend):
         """Start `task`; the plan is built at the next `act()`."""
         self._task = task
         self._plan = None
+        self._hold, self._failure = None, None
         self._quat = top_down_quat(grasp_yaw(task))
 
     def act(self, obs: RobotObservation) -> ActionChunk:
-        """The next `horizon` actions of the plan from `obs.time_s`.
+        """The next `horizon` actions of the current leg from `obs.time_s` (class docstring).
 
         Raises:
-            PolicyError: before `reset()`, or when the first observation of an
-                episode has no `tcp_pose`.
+            PolicyError: before `reset()`, or when an observation has no `tcp_pose`
+                (the first one is planned from, the later ones measure progress).
         """
         started = time.perf_counter()
         if self._task is None:
             raise PolicyError("ScriptedPickPlace.act() called before reset(task)")
+        if obs.tcp_pose is None:
+            raise PolicyError("ScriptedPickPlace needs RobotObservation.tcp_pose to plan from")
+        now = float(obs.time_s)
+        tcp = np.asarray(obs.tcp_pose.position, dtype=float)
         if self._plan is None:
-            if obs.tcp_pose is None:
-                raise PolicyError("ScriptedPickPlace needs RobotObservation.tcp_pose to plan from")
             self._plan = build_plan(obs.tcp_pose, self._task, self._config)
-            self._plan_start_s = float(obs.time_s)
+            self._plan_start_s = self._leg_start_s = now
+            self._leg = 1
             logger.info(
-                "scripted plan for %r: %d knots over %.2f s",
+                "scripted plan for %r: %d knots over %.2f s (nominal)",
                 self._task.prompt,
                 len(self._plan),
                 self._plan[-1].time_s,
             )
+        self._advance(now, tcp)
+        positions, gripper = self._reference(now)
         cfg = self._config
-        times = float(obs.time_s) - self._plan_start_s + cfg.dt_s * np.arange(cfg.horizon)
-        positions, gripper = sample_plan(self._plan, times)
         actions = np.empty((cfg.horizon, 8))
         actions[:, 0:3] = positions
         actions[:, 3:7] = self._quat
         actions[:, 7] = gripper
         return ActionChunk(
-            start_time_s=float(obs.time_s),
+            start_time_s=now,
             dt_s=cfg.dt_s,
             actions=actions,
             space=ActionSpace.EE_POSE_ABS,
@@ -196,8 +220,73 @@ class ScriptedPickPlace(PolicyBackend):
             inference_ms=1e3 * (time.perf_counter() - started),
         )
 
+    def _advance(self, now: float, tcp: np.ndarray) -> None:
+        """End every leg that is finished at `now` (several when legs take no time); detect a timeout."""
+        knots = self._plan
+        assert knots is not None
+        while self._failure is None and self._leg < len(knots):
+            start, target = knots[self._leg - 1], knots[self._leg]
+            nominal_s = target.time_s - start.time_s
+            elapsed = now - self._leg_start_s
+            distance = float(np.linalg.norm(tcp - target.position))
+            reached = target.tolerance_m is None or distance <= target.tolerance_m
+            if elapsed + _TIME_SLACK_S >= nominal_s and reached:
+                logger.info(
+                    "reached %r at t=%.2f s, %.2f s after its leg began (nominal %.2f s), TCP %.3f m from it",
+                    target.name,
+                    now,
+                    elapsed,
+                    nominal_s,
+                    distance,
+                )
+                self._leg += 1
+                self._leg_start_s = now
+                continue
+            if elapsed > nominal_s + self._config.leg_timeout_s:
+                self._failure = (
+                    f"knot {target.name!r} not reached within {nominal_s + self._config.leg_timeout_s:.2f} s "
+                    f"(TCP {distance:.3f} m from it, tolerance {target.tolerance_m} m)"
+                )
+                self._hold = tcp.copy()
+                logger.error("scripted plan failed: %s; holding the TCP at %s", self._failure, tcp.round(3))
+            break
+
+    def _reference(self, now: float) -> tuple[np.ndarray, np.ndarray | float]:
+        """Positions (T, 3) m and gripper command(s) of the chunk starting at `now`."""
+        knots, cfg = self._plan, self._config
+        assert knots is not None
+        done = knots[min(self._leg, len(knots)) - 1]  # the last knot reached
+        if self._hold is not None:
+            return np.broadcast_to(self._hold, (cfg.horizon, 3)), done.gripper
+        if self._leg >= len(knots):
+            return np.broadcast_to(done.position, (cfg.horizon, 3)), done.gripper
+        target = knots[self._leg]
+        plan_t = done.time_s + (now - self._leg_start_s) + cfg.dt_s * np.arange(cfg.horizon)
+        positions, _ = sample_plan(knots, np.minimum(plan_t, target.time_s))
+        return positions, done.gripper
+
+    @property
+    def current_knot(self) -> str:
+        """Name of the knot the plan is heading for; the last knot's once the plan is done.
+
+        Raises:
+            PolicyError: no plan yet.
+        """
+        knots = self.plan_waypoints()
+        return knots[min(self._leg, len(knots) - 1)].name
+
+    @property
+    def finished(self) -> bool:
+        """Every knot reached (False before the first `act()`)."""
+        return self._plan is not None and self._leg >= len(self._plan)
+
+    @property
+    def failure(self) -> str | None:
+        """Why the plan failed (a leg timed out), or None."""
+        return self._failure
+
     def plan_waypoints(self) -> tuple[Waypoint, ...]:
-        """The current episode's plan knots (times relative to the plan start).
+        """The current episode's plan knots (nominal times relative to the plan start).
 
         Raises:
             PolicyError: no plan yet (before the first `act()` after `reset()`).

@@ -8,7 +8,7 @@ import pytest
 
 from services.filter.config import FilterConfig
 from services.filter.constraints.point_barrier import PointBarrier
-from services.filter.node import diagnostics_pb
+from services.filter.node import diagnostics_pb, grid_field_from_level, predicted_h
 from services.filter.safety_filter import FilterDiagnostics, FilterStatus, SafetyFilter
 from vlpsa import fr3
 from vlpsa.kinematics import FR3Kinematics
@@ -90,3 +90,38 @@ def test_field_barrier_figures_on_the_wire() -> None:
     assert msg.barrier_update_ms == pytest.approx(0.8) and msg.barrier_rows_used == 64
     assert msg.barrier_min_h == pytest.approx(0.012)
     assert {g.name: g.min_h for g in msg.min_h_per_group} == pytest.approx({"fr3_link7": 0.012, "cube": 0.05})
+
+
+def test_predicted_h_lowers_only_where_the_field_falls() -> None:
+    h = np.array([[[0.010, 0.020, 0.0]]], dtype=np.float32)
+    dh_dt = np.array([[[-0.0875, 0.05, 0.0]]], dtype=np.float32)  # a 0.35 m/s approach at 0.25 m slope
+    np.testing.assert_allclose(predicted_h(h, dh_dt, 0.1), [[[0.010 - 0.00875, 0.020, 0.0]]], rtol=1e-6)
+    np.testing.assert_array_equal(predicted_h(h, None, 0.1), h)
+    np.testing.assert_array_equal(predicted_h(h, dh_dt, 0.0), h)
+    assert predicted_h(h, dh_dt, 0.1).dtype == np.float32
+    h_before = h.copy()
+    predicted_h(h, dh_dt, 0.2)
+    np.testing.assert_array_equal(h, h_before)  # the decoded level is not modified
+
+
+def test_grid_field_from_level_carries_the_prediction_and_the_rate() -> None:
+    from services.poisson.codec import DecodedLevel
+    from vlpsa.types import GridLevel
+
+    values = np.full((3, 3, 3), 0.02, dtype=np.float32)
+    rate = np.zeros_like(values)
+    rate[1, 1, 1] = -0.1
+    level = DecodedLevel(
+        h=GridLevel(origin=np.zeros(3), spacing_m=0.02, values=values),
+        dh_dt=rate,
+        gap=0.0,
+        iterations=1,
+        relative_residual=0.0,
+        solver="test",
+    )
+    field = grid_field_from_level(level, horizon_s=0.15)
+    h = field.h.numpy()
+    assert h[1, 1, 1] == pytest.approx(0.02 - 0.015, abs=1e-7)
+    assert h[0, 0, 0] == pytest.approx(0.02)
+    np.testing.assert_array_equal(field.dh_dt.numpy(), rate)
+    assert field.spacing_m == 0.02

@@ -31,7 +31,32 @@ def unfiltered_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess
 
     port = free_port()
     ports = [f"bus.hub_listen=tcp/127.0.0.1:{port}", f"bus.connect=[tcp/127.0.0.1:{port}]"]
-    return _demo(tmp_path_factory.mktemp("nofilter"), ports, "--no-filter", "--seed", "7")
+    # 12 s of the 20 s episode: the post is hit at 4.46 s, the ball at 4.68 s; the rest is CI time
+    overrides = [*ports, "sim.core.episode_timeout_s=12"]
+    return _demo(tmp_path_factory.mktemp("nofilter"), overrides, "--no-filter", "--seed", "7")
+
+
+@pytest.fixture(scope="module")
+def filtered_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.CompletedProcess[str], Path]:
+    from tests.conftest import free_port
+
+    port = free_port()
+    ports = [f"bus.hub_listen=tcp/127.0.0.1:{port}", f"bus.connect=[tcp/127.0.0.1:{port}]"]
+    return _demo(tmp_path_factory.mktemp("filter"), ports, "--seed", "7")
+
+
+def test_filtered_demo_completes_the_task_without_contact(filtered_run) -> None:
+    """The shipped config (barrier on): the same seed as the colliding unfiltered run."""
+    proc, run = filtered_run
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["filter"] == "on"
+    assert summary["config"]["filter"]["core"]["barrier"]["enabled"] is True
+    assert summary["collisions"] == []
+    assert summary["success"] is True and summary["end_reason"] == "success"
+    assert summary["min_h"] is not None and summary["min_h"] >= 0.0
+    # rows on every tick once the first field has come (the first ~50 ms brake on FIELD_STALE)
+    assert summary["barrier_ticks"] >= summary["filter_ticks"] - 100
 
 
 def test_unfiltered_demo_collides_and_writes_its_files(unfiltered_run) -> None:

@@ -49,12 +49,31 @@ def _by_name(knots: tuple[Waypoint, ...]) -> dict[str, Waypoint]:
     return {k.name: k for k in knots}
 
 
-def _rollout(policy: ScriptedPickPlace, t0: float, duration_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Sample the plan densely: the first row of chunks asked every dt."""
+def _at(position: np.ndarray) -> Pose:
+    return Pose(position=np.asarray(position, dtype=float), quat_wxyz=START.quat_wxyz)
+
+
+def _track(
+    policy: ScriptedPickPlace, t0: float, duration_s: float, stuck=None
+) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Closed loop with an ideal arm: the TCP is where the last chunk said it would be one dt later.
+
+    `stuck(t, commanded)` may return another TCP position (an arm held back). Returns the
+    times (from t0), the first row of every chunk and the knot each chunk headed for.
+    """
     dt = policy.config.dt_s
-    times = t0 + dt * np.arange(round(duration_s / dt) + 1)
-    rows = np.stack([policy.act(_obs(t)).actions[0] for t in times])
-    return times - t0, rows
+    tcp = START.position.copy()
+    times, rows, heading = [], [], []
+    for k in range(round(duration_s / dt) + 1):
+        t = t0 + k * dt
+        chunk = policy.act(_obs(t, _at(tcp)))
+        times.append(t - t0)
+        rows.append(chunk.actions[0].copy())
+        heading.append(policy.current_knot)
+        tcp = chunk.actions[1, :3].copy()
+        if stuck is not None:
+            tcp = np.asarray(stuck(t + dt, tcp), dtype=float)
+    return np.array(times), np.stack(rows), heading
 
 
 def test_waypoints_visit_pregrasp_grasp_lift_carry_place() -> None:
@@ -89,32 +108,18 @@ def test_waypoints_visit_pregrasp_grasp_lift_carry_place() -> None:
     # Straight legs at the configured speed.
     leg = np.linalg.norm(knots["above_place"].position - knots["lift"].position)
     assert knots["above_place"].time_s - knots["lift"].time_s == pytest.approx(leg / 0.25)
-
-
-def test_chunk_passes_through_each_waypoint_at_its_time() -> None:
-    t0 = 2.0
-    policy = _policy(t0=t0)
-    for knot in policy.plan_waypoints():
-        chunk = policy.act(_obs(t0 + knot.time_s))
-        np.testing.assert_allclose(chunk.actions[0, :3], knot.position, atol=1e-12)
-        assert chunk.actions[0, 7] == knot.gripper
-
-
-def test_gripper_closes_exactly_at_grasp_and_opens_at_place() -> None:
-    t0 = 1.0
-    policy = _policy(t0=t0)
-    knots = _by_name(policy.plan_waypoints())
-    t_close, t_open = knots["grasp"].time_s, knots["place"].time_s
-    rel, rows = _rollout(policy, t0, knots["retreat"].time_s + 0.5)
-    expected = ((rel >= t_close) & (rel < t_open)).astype(float)
-    np.testing.assert_array_equal(rows[:, 7], expected)
-    # Exactly at the knot times, and an instant before them.
-    assert policy.act(_obs(t0 + t_close)).actions[0, 7] == 1.0
-    assert policy.act(_obs(t0 + t_close - 1e-6)).actions[0, 7] == 0.0
-    assert policy.act(_obs(t0 + t_open)).actions[0, 7] == 0.0
-    assert policy.act(_obs(t0 + t_open - 1e-6)).actions[0, 7] == 1.0
-    # The TCP is at the grasp (place) pose whenever the gripper changes.
-    np.testing.assert_allclose(policy.act(_obs(t0 + t_close)).actions[0, :3], OBJECT, atol=1e-12)
+    tolerances = {name: k.tolerance_m for name, k in knots.items()}
+    assert tolerances == {
+        "start": None,
+        "pre_grasp": 0.03,
+        "grasp": 0.01,
+        "grasped": None,
+        "lift": 0.03,
+        "above_place": 0.03,
+        "place": 0.02,
+        "released": None,
+        "retreat": 0.03,
+    }
 
 
 def test_chunk_shape_timing_and_space() -> None:
@@ -130,19 +135,21 @@ def test_chunk_shape_timing_and_space() -> None:
         assert chunk.space is ActionSpace.EE_POSE_ABS
         assert chunk.prompt == "put the block in the bowl"
         assert np.all(np.isfinite(chunk.actions))
-    # Consecutive chunks agree where they overlap (same plan, shifted by one step).
-    a = policy.act(_obs(6.0)).actions
-    b = policy.act(_obs(6.1)).actions
+    # Consecutive chunks of one leg agree where they overlap (the same segment, shifted by one step).
+    a = policy.act(_obs(5.3)).actions
+    b = policy.act(_obs(5.4)).actions
     np.testing.assert_allclose(a[1:], b[:-1], atol=1e-12)
+    step = np.linalg.norm(np.diff(a[:, :3], axis=0), axis=1)
+    np.testing.assert_allclose(step[:-1], 0.25 * cfg.dt_s, atol=1e-12)
+    assert 0.0 < step[-1] <= 0.25 * cfg.dt_s  # it arrives at the pre-grasp and holds it
 
 
 def test_plan_is_deterministic_and_pure() -> None:
-    times = [0.0, 0.1, 0.7, 3.3, 8.0]
     runs = []
     for _ in range(2):
         policy = ScriptedPickPlace()
         policy.reset(_task())
-        runs.append(np.stack([policy.act(_obs(3.0 + t)).actions for t in times]))
+        runs.append(_track(policy, 3.0, 9.0)[1])
     np.testing.assert_array_equal(runs[0], runs[1])
     # The plan starts from the first observation after reset, and reset replans.
     policy = ScriptedPickPlace()
@@ -155,11 +162,13 @@ def test_plan_is_deterministic_and_pure() -> None:
     policy.act(_obs(0.2, moved))
     np.testing.assert_allclose(policy.plan_waypoints()[0].position, moved.position)
     assert policy.plan_start_s == 0.2
+    assert policy.current_knot == "pre_grasp"
 
 
 def test_orientation_is_constant_unit_top_down_and_object_aligned() -> None:
-    policy = _policy()
-    _, rows = _rollout(policy, 2.0, 12.0)
+    policy = ScriptedPickPlace()
+    policy.reset(_task())
+    _, rows, _ = _track(policy, 2.0, 12.0)
     quats = rows[:, 3:7]
     np.testing.assert_allclose(np.linalg.norm(quats, axis=1), 1.0, atol=1e-12)
     np.testing.assert_array_equal(quats, np.broadcast_to(quats[0], quats.shape))
@@ -178,30 +187,105 @@ def test_grasp_yaw_closes_across_the_narrow_side_and_folds() -> None:
     np.testing.assert_allclose(top_down_quat(0.0), [0.0, 1.0, 0.0, 0.0])
 
 
+def test_an_ideal_arm_visits_every_knot_in_order_close_to_the_nominal_times() -> None:
+    policy = ScriptedPickPlace()
+    policy.reset(_task())
+    rel, rows, heading = _track(policy, 0.0, 12.0)
+    knots = _by_name(policy.plan_waypoints())
+    order = list(dict.fromkeys(heading))
+    assert order == ["pre_grasp", "grasp", "grasped", "lift", "above_place", "place", "released", "retreat"]
+    assert policy.finished and policy.failure is None
+    # Each leg ends at most one policy period (plus the one-dt tracking lag) after its nominal end.
+    first_done = rel[heading.index("retreat")]
+    assert knots["released"].time_s <= first_done <= knots["released"].time_s + 8 * 0.1
+    np.testing.assert_allclose(rows[-1, :3], knots["retreat"].position, atol=1e-12)
+    # The gripper closes only at the grasp pose and opens only at the place pose.
+    closing = int(np.argmax(rows[:, 7] == 1.0))
+    opening = closing + int(np.argmax(rows[closing:, 7] == 0.0))
+    assert np.all(rows[:closing, 7] == 0.0) and np.all(rows[closing:opening, 7] == 1.0)
+    assert np.all(rows[opening:, 7] == 0.0)
+    np.testing.assert_allclose(rows[closing, :3], OBJECT, atol=0.01)
+    np.testing.assert_allclose(rows[opening, :3], knots["place"].position, atol=0.02)
+
+
+def test_gripper_waits_for_an_arm_held_above_the_grasp() -> None:
+    """The safety filter holding the fingers 5.6 cm up for 3 s delays the grasp instead of closing in air."""
+    policy = ScriptedPickPlace()
+    policy.reset(_task())
+    floor = OBJECT[2] + 0.056
+    release_s = 6.0
+
+    def held(t: float, commanded: np.ndarray) -> np.ndarray:
+        if t >= release_s:
+            return commanded
+        return np.array([commanded[0], commanded[1], max(commanded[2], floor)])
+
+    rel, rows, heading = _track(policy, 0.0, 12.0, held)
+    knots = _by_name(policy.plan_waypoints())
+    assert release_s > knots["grasp"].time_s + 2.0  # the nominal schedule would have closed long before
+    closing = rel[int(np.argmax(rows[:, 7] == 1.0))]
+    assert release_s <= closing <= release_s + 0.3
+    before = rel < release_s
+    assert np.all(rows[before, 7] == 0.0)
+    # While held, the reference waits at the grasp pose (it does not run on into the lift).
+    waiting = before & (rel > knots["grasp"].time_s + 0.2)
+    np.testing.assert_allclose(rows[waiting, :3], np.broadcast_to(OBJECT, (int(waiting.sum()), 3)))
+    assert {h for h, b in zip(heading, waiting, strict=True) if b} == {"grasp"}
+    assert policy.failure is None
+
+
+def test_a_leg_that_never_finishes_fails_the_plan_and_holds_the_tcp() -> None:
+    cfg = ScriptedConfig(leg_timeout_s=2.0)
+    policy = ScriptedPickPlace(cfg)
+    policy.reset(_task())
+    floor = OBJECT[2] + 0.056
+
+    def held(t: float, commanded: np.ndarray) -> np.ndarray:
+        return np.array([commanded[0], commanded[1], max(commanded[2], floor)])
+
+    rel, rows, heading = _track(policy, 0.0, 10.0, held)
+    knots = _by_name(policy.plan_waypoints())
+    assert policy.failure is not None and "'grasp'" in policy.failure and "0.056 m" in policy.failure
+    deadline = knots["grasp"].time_s - knots["pre_grasp"].time_s + 2.0
+    failed = rel > rel[heading.index("grasp")] + deadline + 0.1
+    assert failed.sum() > 10
+    np.testing.assert_allclose(rows[failed, :3], np.broadcast_to(rows[failed][0, :3], (int(failed.sum()), 3)))
+    assert rows[failed][0, 2] == pytest.approx(floor)  # where the arm was held, not the unreachable grasp
+    assert np.all(rows[:, 7] == 0.0)  # never closed in mid-air
+    assert not policy.finished
+
+
 def test_carry_segment_is_straight_at_carry_height() -> None:
     cfg = ScriptedConfig(carry_height_m=0.3, speed_m_s=0.2)
-    t0 = 0.0
-    policy = _policy(cfg, t0=t0)
+    policy = ScriptedPickPlace(cfg)
+    policy.reset(_task())
+    _, rows, heading = _track(policy, 0.0, 14.0)
     knots = _by_name(policy.plan_waypoints())
     a, b = knots["lift"], knots["above_place"]
-    rel, rows = _rollout(policy, t0, knots["retreat"].time_s)
-    inside = (rel >= a.time_s) & (rel <= b.time_s)
+    inside = np.array([h == "above_place" for h in heading])
     assert inside.sum() > 5
     p = rows[inside, :3]
     np.testing.assert_allclose(p[:, 2], OBJECT[2] + 0.3, atol=1e-12)
-    # Each sample lies on the segment a -> b, at the fraction its time says (constant speed).
-    frac = (rel[inside] - a.time_s) / (b.time_s - a.time_s)
-    np.testing.assert_allclose(p, a.position + frac[:, None] * (b.position - a.position), atol=1e-12)
+    # Every sample lies on the segment a -> b, spaced by the speed until it holds b.
+    u = b.position - a.position
+    frac = (p - a.position) @ u / (u @ u)
+    np.testing.assert_allclose(p, a.position + frac[:, None] * u, atol=1e-12)
     step = np.linalg.norm(np.diff(p, axis=0), axis=1)
-    np.testing.assert_allclose(step, 0.2 * cfg.dt_s, atol=1e-12)
+    moving = frac[1:] < 1.0 - 1e-9
+    assert moving.sum() > 5
+    np.testing.assert_allclose(step[moving], 0.2 * cfg.dt_s, atol=1e-12)
 
 
 def test_holds_the_final_pose_after_the_plan() -> None:
-    policy = _policy(t0=0.0)
+    policy = ScriptedPickPlace()
+    policy.reset(_task())
+    _track(policy, 0.0, 12.0)
+    assert policy.finished
     last = policy.plan_waypoints()[-1]
-    chunk = policy.act(_obs(last.time_s + 100.0))
+    chunk = policy.act(_obs(100.0, _at(last.position + 0.2)))
     np.testing.assert_allclose(chunk.actions[:, :3], np.broadcast_to(last.position, (16, 3)))
     np.testing.assert_array_equal(chunk.actions[:, 7], 0.0)
+    assert policy.current_knot == "retreat"
 
 
 def test_misuse_raises() -> None:
@@ -222,3 +306,7 @@ def test_config_validation_names_field_and_value() -> None:
         ScriptedConfig(horizon=0)
     with pytest.raises(ConfigError, match=r"ScriptedConfig\.grasp_dwell_s"):
         ScriptedConfig(grasp_dwell_s=float("nan"))
+    with pytest.raises(ConfigError, match=r"ScriptedConfig\.grasp_tolerance_m .* got 0\.0"):
+        ScriptedConfig(grasp_tolerance_m=0.0)
+    with pytest.raises(ConfigError, match=r"ScriptedConfig\.leg_timeout_s"):
+        ScriptedConfig(leg_timeout_s=-1.0)
