@@ -57,7 +57,8 @@ class FR3Kinematics:
     (rad/s).
 
     Pinocchio results for the last q are cached, so asking for several frames
-    at one q (e.g. surface samples) runs the kinematics once.
+    at one q (e.g. surface samples, the filter's TCP and `joint_frames`) runs
+    the kinematics once per q.
     """
 
     def __init__(
@@ -89,8 +90,14 @@ class FR3Kinematics:
         if tuple(names) != fr3.JOINT_NAMES or self._model.nq != fr3.N_JOINTS:
             raise ConfigError(f"urdf {path}: expected joints {fr3.JOINT_NAMES}, got {tuple(names)}")
         self._base_rotation, self._base_translation = _base_transform(base_pose)
+        self._base_is_identity = bool(
+            np.array_equal(self._base_rotation, np.eye(3)) and not self._base_translation.any()
+        )
+        self._base_matrix = self.base_pose
+        # the joints' world placements: references into the data, current after every pass
+        self._joint_placements = [self._data.oMi[joint] for joint in range(1, self._model.njoints)]
         self._frame_ids: dict[str, int] = {frame.name: i for i, frame in enumerate(self._model.frames)}
-        self._cached_q: np.ndarray | None = None
+        self._cached_q: bytes | None = None  # q.tobytes() of the cached pass (cheaper to compare than arrays)
 
     @property
     def model(self) -> pin.Model:
@@ -126,6 +133,8 @@ class FR3Kinematics:
         frame_id = self._frame_id(frame)
         self._update(q)
         placement = self._data.oMf[frame_id]
+        if self._base_is_identity:
+            return placement.translation.copy(), placement.rotation.copy()  # views of the cache
         position = self._base_rotation @ placement.translation + self._base_translation
         rotation = self._base_rotation @ placement.rotation
         return position, rotation
@@ -139,10 +148,41 @@ class FR3Kinematics:
         frame_id = self._frame_id(frame)
         self._update(q)
         jac = pin.getFrameJacobian(self._model, self._data, frame_id, pin.LOCAL_WORLD_ALIGNED)
+        if self._base_is_identity:
+            return jac  # a fresh array
         out = np.empty((6, fr3.N_JOINTS))
         out[:3] = self._base_rotation @ jac[:3]
         out[3:] = self._base_rotation @ jac[3:]
         return out
+
+    def joint_frames(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World poses of the joint frames and the spatial Jacobian at q (7,) rad, from the cached pass.
+
+        The same numbers as `SurfaceSampleSet.joint_frames` (which runs its own pinocchio pass).
+
+        Returns:
+            poses (8, 4, 4): homogeneous world pose of frame j (0 = the base, j = joint j);
+            spatial (6, 7): world spatial Jacobian [v0; w] (services.filter.point_jacobians).
+        """
+        self._update(q)
+        poses = np.empty((fr3.N_JOINTS + 1, 4, 4))
+        base = poses[0] = self._base_matrix
+        for joint, placement in enumerate(self._joint_placements, start=1):
+            poses[joint] = placement.homogeneous
+        jac = self._data.J  # base frame, [v of the point at the base origin; w]
+        if self._base_is_identity:
+            return poses, jac.copy()
+        poses[1:] = base @ poses[1:]
+        spatial = np.empty((6, fr3.N_JOINTS))
+        rb, tb = base[:3, :3], base[:3, 3]
+        w = rb @ jac[3:]
+        spatial[3:] = w
+        # the world origin is the base point -rb^T tb: v0_world = rb v0_base + tb x w
+        spatial[:3] = rb @ jac[:3]
+        spatial[0] += tb[1] * w[2] - tb[2] * w[1]
+        spatial[1] += tb[2] * w[0] - tb[0] * w[2]
+        spatial[2] += tb[0] * w[1] - tb[1] * w[0]
+        return poses, spatial
 
     def tcp_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Position (3,) m and rotation (3, 3) of `fr3_hand_tcp` in world."""
@@ -169,8 +209,9 @@ class FR3Kinematics:
         q = np.asarray(q, dtype=float)
         if q.shape != (fr3.N_JOINTS,):
             raise ValueError(f"q: expected shape ({fr3.N_JOINTS},), got {q.shape}")
-        if self._cached_q is not None and np.array_equal(q, self._cached_q):
+        key = q.tobytes()  # bit equality: the same q gives the same pass
+        if key == self._cached_q:
             return
         pin.computeJointJacobians(self._model, self._data, q)
         pin.updateFramePlacements(self._model, self._data)
-        self._cached_q = q.copy()
+        self._cached_q = key

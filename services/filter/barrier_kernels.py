@@ -14,15 +14,70 @@ have none) and level l,
 s . qd = sum over the joints k moving the point of grad . v0_k + (p x grad) . w_k
 (services.filter.point_jacobians). Field values are sampled in float32 (the
 field's precision; cells and fractions in float64), rows are float64.
+`sample_points` needs h alone: with the tricubic interpolant it skips the
+rate and gradient sums (`tricubic_h`, half the work), the same float32
+operations in the same order as `packed_sample`'s h, so the same value.
 """
 
 from __future__ import annotations
 
 import warp as wp
 
-from services.poisson.query_kernels import DH_DT, GRAD_X, H, node5, packed_sample
+from services.poisson.query_kernels import (
+    DH_DT,
+    GRAD_X,
+    INTERP_TRICUBIC,
+    H,
+    box_cell,
+    cell_fractions,
+    cubic_weights,
+    grid_coordinates,
+    in_box,
+    node5,
+    packed_sample,
+    stencil_index,
+)
 
 INERT_ROW = wp.constant(wp.float64(1.0e-9))  # |s| (field units / rad) at or below which a row is inert
+
+
+@wp.func
+def tricubic_h(table: wp.array3d(dtype=node5), cell: wp.vec3i, f: wp.vec3) -> wp.float32:
+    """h of `query_kernels.packed_tricubic` alone (its value sums, in its order)."""
+    nx, ny, nz = table.shape[0], table.shape[1], table.shape[2]
+    wx, wy, wz = (
+        cubic_weights(f[0], cell[0], nx),
+        cubic_weights(f[1], cell[1], ny),
+        cubic_weights(f[2], cell[2], nz),
+    )
+    value = wp.float32(0.0)
+    for a in range(4):
+        i = stencil_index(cell[0], a, nx)
+        for b in range(4):
+            j = stencil_index(cell[1], b, ny)
+            wab = wx[a] * wy[b]
+            ch = wp.float32(0.0)
+            for c in range(4):
+                ch += wz[c] * table[i, j, stencil_index(cell[2], c, nz)][H]
+            value += wab * ch
+    return value
+
+
+@wp.func
+def sample_h(
+    table: wp.array3d(dtype=node5), origin: wp.vec3d, spacing: wp.float64, interpolant: int, p: wp.vec3d
+) -> wp.float32:
+    """h of `query_kernels.packed_sample` at p (0 outside the level's box), without the rest."""
+    value = wp.float32(0.0)
+    if interpolant == INTERP_TRICUBIC:
+        u = grid_coordinates(p, origin, spacing)
+        nx, ny, nz = table.shape[0], table.shape[1], table.shape[2]
+        if in_box(u, nx, ny, nz):
+            cell = box_cell(u, nx, ny, nz)
+            value = tricubic_h(table, cell, cell_fractions(u, cell))
+    else:
+        value = packed_sample(table, origin, spacing, interpolant, p)[H]
+    return value
 
 
 @wp.struct
@@ -98,7 +153,8 @@ def write_row(
         qdd_max: (7,) float64, read: the joint acceleration limits (rad/s^2).
         hg: h + Delta_l at y; h_here: h_l(y) (field units).
         params: the rows' scalars.
-        out_G: (L M, 8) float64, row `row` written; out_rhs: (L M,) float64, element `row` written.
+        out_G: (L M, 8) float64, row `row` written; out_rhs: (L M,) float64, element `row` written:
+            NaN when the row has a non-finite entry (so a finite rhs vector means finite rows).
     """
     g = wp.vec3d(wp.float64(node[GRAD_X]), wp.float64(node[GRAD_X + 1]), wp.float64(node[GRAD_X + 2]))
     pg = wp.cross(p, g)
@@ -119,7 +175,12 @@ def write_row(
         for k in range(7):
             out_G[row, k] = wp.float64(0.0)
     drift = (wp.float64(node[H]) - h_here) * params.inv_dt + wp.float64(node[DH_DT]) - along
-    out_rhs[row] = row_rhs(hg, drift, along, s_norm, capacity, params)
+    rhs = row_rhs(hg, drift, along, s_norm, capacity, params)
+    # a non-finite G entry or field value where the command leads: a NaN rhs marks the row (the host
+    # checks the rhs alone); wp.max could otherwise hide a NaN drift behind a finite bound
+    if not (wp.isfinite(norm2) and wp.isfinite(node[H]) and wp.isfinite(node[DH_DT]) and wp.isfinite(rhs)):
+        rhs = wp.float64(wp.nan)
+    out_rhs[row] = rhs
 
 
 @wp.kernel
@@ -162,11 +223,11 @@ def sample_points(
         pose[2, 0] * q[0] + pose[2, 1] * q[1] + pose[2, 2] * q[2] + pose[2, 3],
     )
     out_points[t] = p
-    a = wp.float64(packed_sample(table_c, origin_c, spacing_c, interpolant, p)[H])
+    a = wp.float64(sample_h(table_c, origin_c, spacing_c, interpolant, p))
     out_level_h[0, t] = a
     composed = a
     if out_level_h.shape[0] == 2:
-        b = wp.float64(packed_sample(table_f, origin_f, spacing_f, interpolant, p)[H])
+        b = wp.float64(sample_h(table_f, origin_f, spacing_f, interpolant, p))
         out_level_h[1, t] = b
         composed = wp.max(a, b)
     out_h[t] = composed - stale_margin

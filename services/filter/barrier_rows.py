@@ -4,7 +4,9 @@ Built once per field (`set_field`): the levels' nodes are packed and the
 kernels' arguments fixed. `sample` (per q) writes the joint poses and replays
 `sample_points`; `rows` (per previous command) writes the spatial Jacobian
 and the command and replays `barrier_rows`. On the CPU the inputs and
-outputs are numpy views of the warp arrays.
+outputs are numpy views of the warp arrays, and `bind_rows` points the rows'
+outputs at caller memory (the filter's stacked QP), so they are written where
+they are solved.
 """
 
 from __future__ import annotations
@@ -72,7 +74,7 @@ class BarrierRows:
 
     Attributes:
         G: (L M, 8) rows on z = [qd, slack], row l M + r for level l and row point r.
-        rhs: (L M,) right-hand sides.
+        rhs: (L M,) right-hand sides; NaN on a row with a non-finite entry.
     """
 
     G: np.ndarray
@@ -111,6 +113,7 @@ class BarrierRowKernel:
         self._stale: float | None = None
         self._sample_launch: wp.Launch | None = None
         self._rows_launch: wp.Launch | None = None
+        self._bound: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def n_levels(self) -> int:
@@ -125,6 +128,50 @@ class BarrierRowKernel:
     def n_row_points(self) -> int:
         """M, the points with rows (those not on the fixed base)."""
         return self._n_rows
+
+    @property
+    def bound(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The (G, rhs) arrays the rows are written into (`bind_rows`), None for the own buffers."""
+        return self._bound
+
+    def bind_rows(self, G: np.ndarray | None, rhs: np.ndarray | None) -> bool:
+        """Write the rows into G (L M, 8) and rhs (L M,) (C-contiguous float64, CPU) from now on.
+
+        The arrays are aliased, not copied: keep them alive while bound. A new
+        sample layout (`set_samples` with other sizes) unbinds; None unbinds.
+
+        Returns:
+            True when bound; False (own buffers) for None, another shape, dtype or
+            layout, or a field not on the CPU.
+        """
+        self._bound = None
+        ok = (
+            G is not None
+            and rhs is not None
+            and self._on_host
+            and self._rows_launch is not None
+            and G.shape == (self.n_levels * self._n_rows, 8)
+            and rhs.shape == (G.shape[0],)
+            and G.dtype == np.float64
+            and rhs.dtype == np.float64
+            and G.flags.c_contiguous
+            and rhs.flags.c_contiguous
+        )
+        if ok:
+            out_G = wp.array(G, dtype=wp.float64, copy=False, device=self._device)
+            out_rhs = wp.array(rhs, dtype=wp.float64, copy=False, device=self._device)
+            self._bound = (G, rhs)
+            self._host_rows = BarrierRows(G=G, rhs=rhs)
+        elif self._rows_launch is not None:
+            out_G, out_rhs = self._G, self._rhs
+            if self._on_host:
+                self._host_rows = BarrierRows(G=self._G.numpy(), rhs=self._rhs.numpy())
+        else:
+            return False
+        self._rows_launch.set_param_by_name("out_G", out_G)
+        self._rows_launch.set_param_by_name("out_rhs", out_rhs)
+        self._bound_arrays = (out_G, out_rhs)  # the launch keeps pointers only
+        return ok
 
     def set_samples(self, local: np.ndarray, joint: np.ndarray) -> None:
         """The sample layout: points (N, 3) m in the frames of their joints (N,) int in 0..7.
@@ -199,7 +246,7 @@ class BarrierRowKernel:
             )
             self._host_rows = BarrierRows(G=self._G.numpy(), rhs=self._rhs.numpy())
         self._n, self._n_rows = n, n_rows
-        self._scalars, self._stale = None, None
+        self._scalars, self._stale, self._bound = None, None, None
 
     def sample(self, poses: np.ndarray, stale_margin: float) -> SampledPoints:
         """World points and field values for joint poses (8, 4, 4) (world; 0 = base).

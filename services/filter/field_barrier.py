@@ -21,11 +21,14 @@ Samples on fr3_link0 get no rows: the base is fixed, no command moves them
 infeasible). They still appear in `min_h_per_group`.
 
 The field levels are `GridField`s on any warp device (the filter node puts
-them on the CPU). Per tick, one pinocchio pass gives the joint poses and the
-spatial Jacobian (`SurfaceSampleSet.joint_frames`); one recorded launch
+them on the CPU). Per tick, the samples' kinematics give the joint poses and
+the spatial Jacobian (`FR3Kinematics.joint_frames`, from the pinocchio pass
+the filter's TCP already ran at that q); one recorded launch
 moves the samples and samples the levels (`update`), one more writes every
 row (`compute_qp_inequalities`, `barrier_rows.BarrierRowKernel`); `set_field`
-packs the levels once. The numpy path (`SurfaceSampleSet.motion`,
+packs the levels once. `bind_rows` lets the rows be written straight into
+the filter's stacked QP (no copies); unbound, each build returns fresh
+arrays. The numpy path (`SurfaceSampleSet.motion`,
 `queries.sample_dual`, `PointBarrier.update_discrete`) is the same maths and
 the tests' reference.
 
@@ -136,6 +139,9 @@ class FieldBarrier(Constraint):
         self._update_count = 0
         self._rows_key: tuple | None = None
         self._rows: Inequality | None = None
+        self._scalars: RowScalars | None = None
+        self._qdd_max = tuple(float(v) for v in fr3.QDD_MAX)
+        self._bind_request: tuple[np.ndarray, np.ndarray] | None = None
         self.last_update: BarrierUpdate | None = None
 
     @property
@@ -243,18 +249,19 @@ class FieldBarrier(Constraint):
         if gripper_width_m is not None and gripper_width_m != self._gripper_width_m:
             samples.set_gripper_width(gripper_width_m)
             self._gripper_width_m = float(gripper_width_m)
-        poses, spatial = samples.joint_frames(q)
+        poses, spatial = samples.kinematics.joint_frames(q)
         if samples.layout_version != self._layout_version:
             kernel.set_samples(samples.local_points, samples.point_joint)
             self._layout_version = samples.layout_version
             self._groups = (samples.group_names, samples.group_starts)
             self._has_row = samples.point_joint > 0
+            self._bind_kernel()
         kin_done = time.perf_counter()
         sampled = kernel.sample(poses, margin)
         query_done = time.perf_counter()
         self._forget_rows()
         h = sampled.h
-        if not np.all(np.isfinite(sampled.level_h)):
+        if not np.isfinite(sampled.level_h).all():
             raise ValueError("FieldBarrier.update: the field has non-finite values at the samples")
         self._spatial, self._stale_margin = spatial, margin
         self._update_count += 1
@@ -285,14 +292,43 @@ class FieldBarrier(Constraint):
     def row_scalars(self, dt_s: float) -> RowScalars:
         """The rows' scalars for control period dt_s (s) and the last update's stale margin."""
         config = self._config
-        return RowScalars(
+        dt, margin = float(dt_s), self._stale_margin + config.clearance_margin
+        last = self._scalars
+        if last is not None and last.dt_s == dt and last.margin == margin:
+            return last
+        self._scalars = RowScalars(
             alpha_per_s=config.alpha_per_s,
-            dt_s=float(dt_s),
-            margin=self._stale_margin + config.clearance_margin,
+            dt_s=dt,
+            margin=margin,
             retreat_rad_s=config.retreat_rad_s,
             braking_share=config.braking_share,
-            qdd_max=tuple(float(v) for v in fr3.QDD_MAX),
+            qdd_max=self._qdd_max,
         )
+        return self._scalars
+
+    def bind_rows(self, G: np.ndarray | None, h: np.ndarray | None) -> bool:
+        """Build the rows into G (L M, 8) and h (L M,) (e.g. a slot of the filter's QP) from now on.
+
+        The arrays are aliased: every later build overwrites them, and
+        `compute_qp_inequalities` returns them (not copies). Only on the CPU
+        and for the current row layout; a new layout (gripper width, held
+        object, field) drops the binding. None unbinds.
+
+        Returns:
+            True when bound (False: the rows go to fresh arrays, as unbound).
+        """
+        self._bind_request = None if G is None or h is None else (G, h)
+        self._rows_key = None  # the next build writes into the new target
+        return self._bind_kernel()
+
+    def _bind_kernel(self) -> bool:
+        kernel, request = self._rows_kernel, self._bind_request
+        if kernel is None or kernel.n_points < 0:
+            return False
+        bound = kernel.bind_rows(*(request if request is not None else (None, None)))
+        if not bound:
+            self._bind_request = None
+        return bound
 
     def compute_qp_inequalities(self, state: FilterState, dt_s: float) -> Inequality | None:
         """The rows at the last `update`'s q for the previous command `state.qd_prev` and period dt_s.
@@ -300,7 +336,8 @@ class FieldBarrier(Constraint):
         Built once per (update, qd_prev, dt_s): one launch. None without a
         field or before an update. A non-finite row (field values that are
         not finite where a command leads) gives one row no command meets, so
-        the filter brakes.
+        the filter brakes. Fresh arrays per build, unless bound (`bind_rows`):
+        then the bound arrays.
 
         Raises:
             ValueError: qd_prev not a finite (7,) vector or dt_s not finite and > 0.
@@ -309,7 +346,7 @@ class FieldBarrier(Constraint):
         if kernel is None or spatial is None:
             return None
         qd_prev = np.asarray(state.qd_prev, dtype=np.float64)
-        if qd_prev.shape != (N_QD,) or not np.all(np.isfinite(qd_prev)):
+        if qd_prev.shape != (N_QD,) or not np.isfinite(qd_prev).all():
             raise ValueError(
                 f"FieldBarrier: qd_prev must be a finite ({N_QD},) vector, got {state.qd_prev!r}"
             )
@@ -321,10 +358,12 @@ class FieldBarrier(Constraint):
             start = time.perf_counter()
             out = kernel.rows(spatial, qd_prev, self.row_scalars(dt))
             shape = (kernel.n_levels, kernel.n_row_points)
-            try:
-                self._barrier.set_rows(out.G.copy(), out.rhs.copy(), shape)
+            if np.isfinite(out.rhs).all():  # the kernel marks a row with a non-finite entry by a NaN rhs
+                bound = kernel.bound is not None
+                G, h = (out.G, out.rhs) if bound else (out.G.copy(), out.rhs.copy())
+                self._barrier.set_rows(G, h, shape, checked=True)
                 self._rows = self._barrier.compute_qp_inequalities(state, dt)
-            except ValueError:
+            else:
                 self._barrier.clear()
                 self._rows = _INFEASIBLE
             self._rows_key = key

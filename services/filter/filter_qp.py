@@ -4,7 +4,9 @@
 tests). `QPWorkspace` is the per-tick form: G and h are allocated once per
 row layout (the blocks' names and sizes) and each tick's blocks are written
 into views of them, so the tick does no stacking and the layout (row slices,
-prunable split, constant joint-limit rows) is computed once.
+prunable split, constant joint-limit rows) is computed once. A block may
+build its rows straight into its slot (`QPWorkspace.slot_arrays`; the field
+barrier's kernel does): `write` then copies nothing for it.
 """
 
 from __future__ import annotations
@@ -140,6 +142,8 @@ class QPWorkspace:
             h=np.zeros(start),
             rows=rows,
         )
+        # (G, h) views of each slot, made once: a block that returns these very arrays is not copied
+        self._slot_views = tuple((G[slot.rows], self.qp.h[slot.rows]) for slot in slots)
         mask = np.zeros(start, dtype=bool)
         mask[self.n_fixed :] = True
         self.prunable = PrunableRows.from_mask(mask)
@@ -150,6 +154,13 @@ class QPWorkspace:
     @property
     def n_rows(self) -> int:
         return int(self.qp.h.shape[0])
+
+    def slot_arrays(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """(G, h) of slot `index`: C-contiguous views a block may build its rows into.
+
+        `write` skips the copy of a block whose rows are these arrays.
+        """
+        return self._slot_views[index]
 
     def write(
         self,
@@ -175,9 +186,11 @@ class QPWorkspace:
         qp.h[:CLF_ROWS] = clf.h
         np.multiply(nominal_qd, -self._weight, out=qp.q[:N_QD])
         self._limits.write_h(q, qd_prev, dt_s, self._limit_h)
-        for slot, block in zip(self.slots, barriers, strict=True):
-            qp.G[slot.rows] = block.G
-            qp.h[slot.rows] = block.h
+        for (G, h), block in zip(self._slot_views, barriers, strict=True):
+            if block.G is not G:
+                G[...] = block.G
+            if block.h is not h:
+                h[...] = block.h
         return qp
 
     def non_finite_block(self) -> str:

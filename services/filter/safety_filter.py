@@ -374,7 +374,10 @@ class SafetyFilter:
                 joint_velocity_weight=tracking.joint_velocity_weight,
                 slack_weight=tracking.slack_weight,
             )
-        qp = workspace.write(clf.inequality, clf.nominal_qd, q, qd_prev, dt, rows)
+            qp = workspace.write(clf.inequality, clf.nominal_qd, q, qd_prev, dt, rows)
+            self._bind_field_rows(workspace)  # later ticks: the kernel writes the rows into the QP
+        else:
+            qp = workspace.write(clf.inequality, clf.nominal_qd, q, qd_prev, dt, rows)
         figures.n_constraints = workspace.n_rows
         bad_block = workspace.non_finite_block()
         if bad_block:
@@ -387,6 +390,14 @@ class SafetyFilter:
         z_tracking[:N_QD] = qd_tracking
         z_tracking[SLACK_INDEX] = slack_tracking
         return self._solve_and_check(workspace, qp, clf, desired, qd_prev, z_tracking, figures)
+
+    def _bind_field_rows(self, workspace: QPWorkspace) -> None:
+        """Point the field barrier's row build at its slot of `workspace` (or unbind without one)."""
+        barrier = self._field_barrier
+        if barrier is None:
+            return
+        slot = next((i for i, s in enumerate(workspace.slots) if s.checked), None)
+        barrier.bind_rows(*(workspace.slot_arrays(slot) if slot is not None else (None, None)))
 
     def _barrier_rows(
         self, state: FilterState, dt_s: float, figures: TickFigures

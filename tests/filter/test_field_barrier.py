@@ -331,6 +331,32 @@ def test_kernel_rows_equal_the_numpy_reference(
     assert barrier.last_update.active_rows == 12
 
 
+def test_bound_rows_are_built_in_place_with_the_same_numbers(
+    samples: SurfaceSampleSet, samples_config: SurfaceSamplesConfig
+) -> None:
+    """bind_rows: the kernel writes into the given arrays (a QP slot), the same rows as unbound."""
+    barrier = FieldBarrier(_barrier_config(samples_config), samples=samples)
+    barrier.set_field(list(_dual_fields()))
+    state = FilterState(time_s=0.0, q=fr3.Q_HOME, qd_prev=np.linspace(-0.5, 0.5, 7))
+    barrier.update(fr3.Q_HOME, field_age_s=0.02)
+    fresh = barrier.compute_qp_inequalities(state, DT)
+    n = fresh.n_rows
+    G, h = np.full((n + 3, 8), 7.0), np.full(n + 3, 7.0)  # the slot is rows 2 .. n + 1
+    assert not barrier.bind_rows(G[2:], h[2:])  # another shape: not bound, rows as before
+    assert barrier.bind_rows(G[2 : n + 2], h[2 : n + 2])
+    rows = barrier.compute_qp_inequalities(state, DT)  # rebuilt into the slot
+    assert rows.G.base is G and rows.h.base is h and rows is not fresh
+    np.testing.assert_array_equal(G[2 : n + 2], fresh.G)
+    np.testing.assert_array_equal(h[2 : n + 2], fresh.h)
+    assert (G[:2] == 7.0).all() and (G[n + 2 :] == 7.0).all() and (h[[0, 1, n + 2]] == 7.0).all()
+    barrier.update(fr3.Q_HOME, field_age_s=0.02)  # a new update is rebuilt in place too
+    assert barrier.compute_qp_inequalities(state, DT).G.base is G
+    assert barrier.bind_rows(None, None) is False
+    unbound = barrier.compute_qp_inequalities(state, DT)
+    assert unbound.G.base is not G
+    np.testing.assert_array_equal(unbound.G, fresh.G)
+
+
 def test_stale_margin_lowers_h_in_every_row(
     samples: SurfaceSampleSet, samples_config: SurfaceSamplesConfig
 ) -> None:

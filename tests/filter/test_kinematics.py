@@ -138,6 +138,43 @@ def test_results_are_copies_and_cache_tracks_q(kin: FR3Kinematics) -> None:
     assert np.linalg.norm(p1 - p2) > 1e-6
 
 
+def test_results_are_copies_after_the_cache_moves_on(kin: FR3Kinematics) -> None:
+    """tcp_pose / tcp_jacobian / joint_frames return arrays the next q's pass does not overwrite."""
+    q1, q2 = _random_qs(2, seed=6)
+    first = (*kin.tcp_pose(q1), kin.tcp_jacobian(q1), *kin.joint_frames(q1))
+    kept = [a.copy() for a in first]
+    kin.tcp_pose(q2), kin.tcp_jacobian(q2), kin.joint_frames(q2)
+    for array, copy in zip(first, kept, strict=True):
+        np.testing.assert_array_equal(array, copy)
+
+
+@pytest.mark.parametrize("moved", [False, True])
+def test_joint_frames_equal_the_samples_own_pass(
+    kin: FR3Kinematics, moved: bool, tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    """joint_frames (the cached pass) gives SurfaceSampleSet.joint_frames' numbers bit for bit."""
+    from services.filter.config import SurfaceSamplesConfig
+    from services.filter.surface_samples import SurfaceSampleSet
+
+    config = SurfaceSamplesConfig(
+        epsilon_m=0.08, dense_radius_m=0.006, cache_dir=tmp_path_factory.getbasetemp()
+    )
+
+    base = np.eye(4)
+    if moved:
+        base[:3, :3], base[:3, 3] = pin.rpy.rpyToMatrix(0.2, 0.1, -0.6), [0.3, -0.2, 0.5]
+    other = FR3Kinematics(base_pose=base) if moved else kin
+    samples = SurfaceSampleSet.from_config(config, other)
+    for q in _random_qs(3, seed=7):
+        other.tcp_pose(q)  # the filter's order: the TCP first, then the samples' frames from the cache
+        poses, spatial = other.joint_frames(q)
+        ref_poses, ref_spatial = samples.joint_frames(q)
+        np.testing.assert_array_equal(poses, ref_poses)
+        np.testing.assert_array_equal(spatial, ref_spatial)
+        assert poses.shape == (8, 4, 4) and spatial.shape == (6, 7)
+        np.testing.assert_allclose(poses[0], base)
+
+
 def test_unknown_frame_lists_known_frames(kin: FR3Kinematics) -> None:
     with pytest.raises(ConfigError, match=r"unknown frame 'nope'.*fr3_hand_tcp"):
         kin.frame_pose(fr3.Q_HOME, "nope")

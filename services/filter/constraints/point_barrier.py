@@ -241,13 +241,16 @@ class PointBarrier(Constraint):
         """Store rows of `discrete_barrier_rows` for (L levels, N points) (checked as `set_rows`)."""
         self.set_rows(rows.G, rows.h, shape)
 
-    def set_rows(self, G: np.ndarray, h: np.ndarray, shape: tuple[int, int]) -> None:
+    def set_rows(
+        self, G: np.ndarray, h: np.ndarray, shape: tuple[int, int], *, checked: bool = False
+    ) -> None:
         """Store rows built elsewhere (the field barrier's kernel: `discrete_barrier_rows`).
 
         Args:
             G: (L * N, 8) rows, row l * N + n for level l and point n (taken, not copied).
             h: (L * N,) right-hand sides.
             shape: (L, N).
+            checked: the caller has verified every entry finite (skip that check).
 
         Raises:
             ValueError: wrong shape or a non-finite entry (the stored rows are then kept).
@@ -256,7 +259,7 @@ class PointBarrier(Constraint):
         n_rows = levels * points
         if G.shape != (n_rows, N_VARS) or h.shape != (n_rows,):
             raise ValueError(f"PointBarrier.set_rows: G {G.shape} and h {h.shape} for shape {shape}")
-        if not (np.isfinite(G).all() and np.isfinite(h).all()):
+        if not checked and not (np.isfinite(G).all() and np.isfinite(h).all()):
             raise ValueError("PointBarrier.set_rows: rows have non-finite entries")
         self._rows, self._shape = Inequality(G=G, h=h), (levels, points)
 
