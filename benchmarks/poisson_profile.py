@@ -46,18 +46,38 @@ def _wall_ms(solve: Any, repeats: int) -> float:
 
 
 def _kernel_table(solver: Any, solve: Any) -> tuple[float, dict[str, dict[str, float]]]:
-    """One solve kernel by kernel under the activity timer: (summed ms, {kernel: launches, total ms})."""
+    """One solve kernel by kernel: (summed ms, {kernel: launches, total ms}).
+
+    On CUDA the times are Warp's CUDA activity timer's; on the CPU, where a
+    launch runs the kernel to completion, the wall time of each launch.
+    """
     solver.use_graphs = False
     solve()  # warm the non-graph path
-    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
-    solve()
-    results = wp.timing_end()
-    solver.use_graphs = True
     table: dict[str, dict[str, float]] = defaultdict(lambda: {"launches": 0, "total_ms": 0.0})
-    for r in results:
-        name = r.name.split()[-1] if r.name else "?"
+
+    def add(name: str, ms: float) -> None:
         table[name]["launches"] += 1
-        table[name]["total_ms"] += r.elapsed
+        table[name]["total_ms"] += ms
+
+    if solver.device.startswith("cuda"):
+        wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+        solve()
+        for r in wp.timing_end():
+            add(r.name.split()[-1] if r.name else "?", r.elapsed)
+    else:
+        launch = solver._launch
+
+        def timed(kernel: Any, *args: Any, **kwargs: Any) -> None:
+            t0 = time.perf_counter()
+            launch(kernel, *args, **kwargs)
+            add(kernel.key, 1e3 * (time.perf_counter() - t0))
+
+        solver._launch = timed
+        try:
+            solve()
+        finally:
+            del solver._launch
+    solver.use_graphs = True
     return sum(v["total_ms"] for v in table.values()), dict(table)
 
 

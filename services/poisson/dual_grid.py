@@ -267,11 +267,14 @@ class DualGridSolver:
         solved: list[tuple[GridField, FieldSolution]] = []
         # One f for both levels (the coarse level's), so h_c and h_f are comparable in the max.
         forcing = domain_forcing(layout.coarse.domain, self.poisson)
-        for n, level in enumerate(layout.levels):
+        pending = []
+        for n, level in enumerate(layout.levels):  # launch every level first: their device work overlaps
             warm = self._last_h[n]
             if warm is not None and tuple(warm.shape) != level.domain.shape:
                 warm = None
-            sol = self._solvers[n].solve(level.domain, forcing, warm_start=warm)
+            pending.append(self._solvers[n].submit(level.domain, forcing, warm_start=warm))
+        for n, level in enumerate(layout.levels):
+            sol = self._solvers[n].finish(pending[n])
             self._last_h[n] = sol.h
             rate = wp.clone(self._rates[n].update(sol.h, stamp_s))
             solved.append(

@@ -472,12 +472,12 @@ def cg_step_direction(
     rz: wp.array(dtype=wp.float64),
     p: wp.array(dtype=wp.float32),
 ):
-    """CG direction update with beta = rz_new / rz: p = z + beta p (0 if rz is 0). Launch dim = cells."""
+    """CG direction update with beta = rz_new / rz: p = z + beta p (p = z if rz is 0). Launch dim = cells."""
     c = wp.tid()
-    beta = wp.float64(0.0)
-    if rz[0] != wp.float64(0.0):
-        beta = rz_new[0] / rz[0]
-    p[c] = wp.float32(wp.float64(z[c]) + beta * wp.float64(p[c]))
+    if rz[0] == wp.float64(0.0):
+        p[c] = z[c]  # a fresh start: the old p is not read (it may hold a failed solve's NaN)
+    else:
+        p[c] = wp.float32(wp.float64(z[c]) + (rz_new[0] / rz[0]) * wp.float64(p[c]))
 
 
 @wp.kernel

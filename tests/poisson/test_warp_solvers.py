@@ -384,3 +384,20 @@ def test_average_flux_forcing_sets_the_boundary_gradient() -> None:
     for m in means:
         assert abs(m - flux.dh0) <= 0.3 * flux.dh0, means
     assert max(constant_means) / min(constant_means) > max(means) / min(means)
+
+
+def test_submitted_solves_overlap_and_match_sequential_ones(sphere_domain: Domain) -> None:
+    """Two solvers launched before either is finished give what each gives alone."""
+    config = PoissonConfig(tolerance=1e-6)
+    a, b = (make_solver("multigrid", config, "cpu") for _ in range(2))
+    moved = build_domain(_sphere(25, (13, 12, 12), 4.0), 0.02, 0.03)
+    pending = [a.submit(sphere_domain, -1.0), b.submit(moved, -2.0)]
+    with pytest.raises(ValueError, match="PendingSolve"):
+        a.finish(pending[1])
+    together = [a.finish(pending[0]), b.finish(pending[1])]
+    alone = [
+        make_solver("multigrid", config, "cpu").solve(d, f) for d, f in ((sphere_domain, -1.0), (moved, -2.0))
+    ]
+    for x, y in zip(together, alone, strict=True):
+        assert x.converged and x.iterations == y.iterations
+        np.testing.assert_array_equal(x.numpy(), y.numpy())

@@ -61,6 +61,15 @@ class FieldSolution:
         return self.h.numpy()
 
 
+@dataclass(frozen=True)
+class PendingSolve:
+    """A solve launched by `FieldSolver.submit`, to be passed to the same solver's `finish`."""
+
+    solver: FieldSolver
+    boundary: np.ndarray
+    started_s: float
+
+
 Forcing = float | np.ndarray | wp.array
 WarmStart = wp.array | np.ndarray | None
 
@@ -68,9 +77,10 @@ WarmStart = wp.array | np.ndarray | None
 class FieldSolver(abc.ABC):
     """Base of the Warp solvers: buffers per grid shape, input checks, residuals, graphs.
 
-    Subclasses implement `_allocate_method(shape)` (their extra buffers) and
-    `_iterate(domain, started)` (the method itself, from `self._u` holding the
-    start and `self._b` holding b = -f, both 0 off the free cells).
+    Subclasses implement `_allocate_method(shape)` (their extra buffers),
+    `_start()` (launch the method from `self._u` holding the start and
+    `self._b` holding b = -f, both 0 off the free cells) and `_complete()`
+    (read back what the method needs and finish it).
     """
 
     name: str = ""
@@ -83,6 +93,7 @@ class FieldSolver(abc.ABC):
         self._spacing: float | None = None
         self._graphs: dict[Any, Any] = {}
         self.use_graphs = True  # False launches kernel by kernel on CUDA too (for profiling)
+        self._stream = wp.Stream(self._device) if self._device.is_cuda else None
         wp.load_module(kernels, device=self._device)
 
     @property
@@ -112,7 +123,8 @@ class FieldSolver(abc.ABC):
         self._r = self._zeros(shape)
         self._dot = self._zeros((1,), wp.float64)
         self._bb = self._zeros((1,), wp.float64)
-        self._count = self._zeros((1,), wp.int32)
+        self._count = self._zeros((1,), wp.int32)  # non-finite forcing values
+        self._count_warm = self._zeros((1,), wp.int32)  # non-finite warm-start values
         self._allocate_method(shape)
 
     @staticmethod
@@ -125,12 +137,17 @@ class FieldSolver(abc.ABC):
         """The subclass's own buffers for grids of `shape`."""
 
     @abc.abstractmethod
-    def _iterate(self, domain: Domain) -> tuple[int, float]:
-        """Run the method on self._u; return (iterations, relative residual of self._u)."""
+    def _start(self) -> None:
+        """Launch the method on self._u (device work only, nothing read back: `submit` returns after it)."""
+
+    @abc.abstractmethod
+    def _complete(self) -> tuple[int, float]:
+        """After `_start`: finish the method (reading back what it needs); return (iterations, relative
+        residual), with the answer in self._u."""
 
     # ----------------------------------------------------------- small helpers
-    def _launch(self, kernel: Any, dim: Any, inputs: list[Any]) -> None:
-        wp.launch(kernel, dim=dim, inputs=inputs, device=self._device)
+    def _launch(self, kernel: Any, dim: Any, inputs: list[Any], block_dim: int | None = None) -> None:
+        wp.launch(kernel, dim=dim, inputs=inputs, device=self._device, block_dim=block_dim)
 
     def _cells(self, inputs: list[Any]) -> list[Any]:
         """Flat views for the grids in `inputs` (other values pass through)."""
@@ -179,14 +196,15 @@ class FieldSolver(abc.ABC):
             self._graphs[key] = graph
         wp.capture_launch(graph)
 
-    def _count_nonfinite(self, u: wp.array) -> int:
-        self._count.zero_()
-        self._launch_cells(kernels.count_nonfinite, [u, self._cell, self._count])
-        return int(self._count.numpy()[0])
+    def _count_nonfinite(self, u: wp.array, count: wp.array) -> None:
+        """count[0] = non-finite values of u on the free cells (read by `finish`)."""
+        count.zero_()
+        self._launch_cells(kernels.count_nonfinite, [u, self._cell, count])
 
     # ------------------------------------------------------------------ inputs
     def _load_forcing(self, forcing: Forcing, shape: Shape) -> None:
         """self._b = -f on free cells, 0 elsewhere."""
+        self._count.zero_()
         if isinstance(forcing, (int, float, np.floating, np.integer)):
             value = float(forcing)
             if not math.isfinite(value):
@@ -195,8 +213,7 @@ class FieldSolver(abc.ABC):
             return
         self._assign(self._b, forcing, "forcing must be a float or an array", shape)
         self._launch_cells(kernels.scale_masked, [self._b, -1.0, self._cell, self._b])
-        if self._count_nonfinite(self._b):
-            raise ValueError("forcing must be finite on the free cells")
+        self._count_nonfinite(self._b, self._count)
 
     @staticmethod
     def _assign(dst: wp.array, value: object, what: str, shape: Shape) -> None:
@@ -213,17 +230,20 @@ class FieldSolver(abc.ABC):
 
     def _load_warm_start(self, warm_start: WarmStart, shape: Shape) -> None:
         """self._u = warm_start on free cells (0 elsewhere), or 0."""
+        self._count_warm.zero_()
         if warm_start is None:
             self._u.zero_()
             return
         self._assign(self._u, warm_start, "warm_start must be an array", shape)
         self._launch_cells(kernels.scale_masked, [self._u, 1.0, self._cell, self._u])
-        if self._count_nonfinite(self._u):
-            raise ValueError("warm_start must be finite on the free cells")
+        self._count_nonfinite(self._u, self._count_warm)
 
     # ------------------------------------------------------------------- solve
     def solve(self, domain: Domain, forcing: Forcing, warm_start: WarmStart = None) -> FieldSolution:
         """Solve Laplacian(h) = forcing on `domain.free`, h = 0 on `domain.boundary`.
+
+        The same as `finish(submit(...))`; call those two to overlap several
+        solvers' device work (each solver has its own CUDA stream).
 
         Args:
             domain: from `build_domain()`; its walls must be boundary.
@@ -243,6 +263,14 @@ class FieldSolver(abc.ABC):
                 cells, or free grid walls.
             SolverError: the iterate stopped being finite.
         """
+        return self.finish(self.submit(domain, forcing, warm_start))
+
+    def submit(self, domain: Domain, forcing: Forcing, warm_start: WarmStart = None) -> PendingSolve:
+        """Check the inputs, upload them and launch the solve on this solver's stream; read nothing back.
+
+        Raises ValueError for malformed inputs found on the host; non-finite
+        array values are found on the device and raised by `finish`.
+        """
         started = time.perf_counter()
         boundary = np.asarray(domain.boundary, dtype=bool)
         if boundary.ndim != 3 or min(boundary.shape) < 3:
@@ -253,37 +281,51 @@ class FieldSolver(abc.ABC):
         spacing = float(domain.spacing_m)
         if not (math.isfinite(spacing) and spacing > 0.0):
             raise ValueError(f"domain.spacing_m must be finite and > 0, got {spacing!r}")
-        if shape != self._shape:
-            self._allocate(shape)
-        if spacing != self._spacing:
-            self._graphs = {}  # spacing is baked into captured launches
-            self._spacing = spacing
-        self._s2 = spacing * spacing
-        self._inv_s2 = 1.0 / self._s2
-        self._load_cells(boundary)
-        self._load_forcing(forcing, shape)
-        self._load_warm_start(warm_start, shape)
-        self._dot_into(self._b, self._b, self._bb)
-        self._b_norm = math.sqrt(max(self._read(self._bb), 0.0))
-        empty = False
-        if self._b_norm == 0.0:  # no free cell, or f = 0 on all of them
-            empty = bool(boundary.all())
-            self._u.zero_()
-            iterations, relative = 0, 0.0
-        else:
-            iterations, relative = self._iterate(domain)
-            if not math.isfinite(relative):
-                raise SolverError(
-                    f"{self.name}: the iterate stopped being finite after {iterations} iterations"
-                )
-        h = wp.clone(self._u)
-        wp.synchronize_device(self._device)
+        with wp.ScopedStream(self._stream):
+            if shape != self._shape:
+                self._allocate(shape)
+            if spacing != self._spacing:
+                self._graphs = {}  # spacing is baked into captured launches
+                self._spacing = spacing
+            self._s2 = spacing * spacing
+            self._inv_s2 = 1.0 / self._s2
+            self._load_cells(boundary)
+            self._load_forcing(forcing, shape)
+            self._load_warm_start(warm_start, shape)
+            self._dot_into(self._b, self._b, self._bb)
+            self._start()
+        return PendingSolve(solver=self, boundary=boundary, started_s=started)
+
+    def finish(self, pending: PendingSolve) -> FieldSolution:
+        """Wait for the solve `submit` launched, finish it and return its solution (see `solve`)."""
+        if pending.solver is not self:
+            raise ValueError("finish() takes the PendingSolve that this solver's submit() returned")
+        with wp.ScopedStream(self._stream):
+            if int(self._count.numpy()[0]):
+                raise ValueError("forcing must be finite on the free cells")
+            if int(self._count_warm.numpy()[0]):
+                raise ValueError("warm_start must be finite on the free cells")
+            self._b_norm = math.sqrt(max(self._read(self._bb), 0.0))
+            empty = False
+            if self._b_norm == 0.0:  # no free cell, or f = 0 on all of them
+                empty = bool(pending.boundary.all())
+                self._u.zero_()
+                iterations, relative = 0, 0.0
+            else:
+                iterations, relative = self._complete()
+                if not math.isfinite(relative):
+                    raise SolverError(
+                        f"{self.name}: the iterate stopped being finite after {iterations} iterations"
+                    )
+            h = wp.clone(self._u)
+            if self._stream is not None:
+                wp.synchronize_stream(self._stream)
         return FieldSolution(
             h=h,
             iterations=iterations,
             relative_residual=relative,
             converged=relative <= self._config.tolerance,
-            solve_ms=1e3 * (time.perf_counter() - started),
+            solve_ms=1e3 * (time.perf_counter() - pending.started_s),
             device=self.device,
             empty=empty,
         )

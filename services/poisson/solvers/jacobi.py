@@ -5,7 +5,6 @@ from __future__ import annotations
 import warp as wp
 
 from services.poisson import kernels
-from services.poisson.domain import Domain
 from services.poisson.solvers.base import FieldSolver, Shape
 
 
@@ -37,6 +36,8 @@ class JacobiSolver(FieldSolver):
             wp.copy(self._u, a)
         self._residual_norm_into(self._u, self._dot)
 
-    def _iterate(self, domain: Domain) -> tuple[int, float]:
+    def _start(self) -> None:
         self._run("sweeps", self._sweeps)
+
+    def _complete(self) -> tuple[int, float]:
         return self._config.jacobi_sweeps, self._relative(self._read(self._dot))

@@ -8,7 +8,6 @@ import numpy as np
 import warp as wp
 
 from services.poisson import kernels
-from services.poisson.domain import Domain
 from services.poisson.solvers.base import FieldSolver, Shape
 
 
@@ -166,15 +165,18 @@ class MultigridSolver(FieldSolver):
         wp.capture_while(self._flag, self._body)
         self._check()  # the true residual of x
 
-    def _iterate(self, domain: Domain) -> tuple[int, float]:
-        cfg = self._config
+    def _start(self) -> None:
         self._iterations.zero_()
         self._launch_cells(kernels.widen, [self._u, self._x])
+        self._run("cycle", self._cycle)
+
+    def _complete(self) -> tuple[int, float]:
+        cfg = self._config
         while True:
-            self._run("cycle", self._cycle)
             relative = self._relative(self._read(self._dot))
             iterations = int(self._iterations.numpy()[0])
             if relative <= cfg.tolerance or iterations >= cfg.max_iterations or not math.isfinite(relative):
                 break
+            self._run("cycle", self._cycle)  # the true residual missed: restart CG from x
         self._launch_cells(kernels.narrow, [self._x, self._u])
         return iterations, relative

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from services.poisson import kernels
-from services.poisson.domain import Domain
 from services.poisson.solvers.base import FieldSolver, Shape
 
 
@@ -29,9 +28,11 @@ class SorSolver(FieldSolver):
                 self._launch_cells(kernels.red_black_relax, inputs)
         self._residual_norm_into(self._u, self._dot)
 
-    def _iterate(self, domain: Domain) -> tuple[int, float]:
-        cfg = self._config
+    def _start(self) -> None:
         self._run(("block", 0), lambda: self._block(0))
+
+    def _complete(self) -> tuple[int, float]:
+        cfg = self._config
         relative = self._relative(self._read(self._dot))
         sweeps = 0
         while relative > cfg.tolerance and sweeps < cfg.max_iterations:
