@@ -24,6 +24,8 @@ Conventions shared by every kernel:
 
 from __future__ import annotations
 
+from typing import Any
+
 import warp as wp
 
 RED = 1
@@ -31,8 +33,8 @@ BLACK = 2
 
 
 @wp.func
-def neighbour_difference(u: wp.array(dtype=wp.float32), c: int, sx: int, sy: int) -> float:
-    """sum_k (u[c] - u_k) over the six face neighbours of free cell c (u flat, float32)."""
+def neighbour_difference(u: wp.array(dtype=Any), c: int, sx: int, sy: int):
+    """sum_k (u[c] - u_k) over the six face neighbours of free cell c (u flat, float32 or float64)."""
     v = u[c]
     return (
         (v - u[c - sx])
@@ -41,20 +43,6 @@ def neighbour_difference(u: wp.array(dtype=wp.float32), c: int, sx: int, sy: int
         + (v - u[c + sy])
         + (v - u[c - 1])
         + (v - u[c + 1])
-    )
-
-
-@wp.func
-def neighbour_difference64(x: wp.array(dtype=wp.float64), c: int, sx: int, sy: int) -> wp.float64:
-    """sum_k (x[c] - x_k) over the six face neighbours of free cell c (x flat, float64)."""
-    v = x[c]
-    return (
-        (v - x[c - sx])
-        + (v - x[c + sx])
-        + (v - x[c - sy])
-        + (v - x[c + sy])
-        + (v - x[c - 1])
-        + (v - x[c + 1])
     )
 
 
@@ -427,7 +415,7 @@ def residual64_norm(
         if c < x.shape[0]:
             v = wp.float64(0.0)
             if cell[c] != wp.uint8(0):
-                v = wp.float64(b[c]) - neighbour_difference64(x, c, sx, sy) * inv_s2
+                v = wp.float64(b[c]) - neighbour_difference(x, c, sx, sy) * inv_s2
             r[c] = wp.float32(v)
             acc += v * v
     wp.tile_atomic_add(rr, wp.tile_sum(wp.tile(acc)))
