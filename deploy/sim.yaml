@@ -29,6 +29,7 @@ policy:
     scripted:
       carry_height_m: 0.2    # TCP 0.22 m above the table: the held cube meets the scene's post
       leg_timeout_s: 5.0     # a knot not reached 5 s past its nominal time fails the plan (logged)
+      # replan_raise_m: 0.1  # opt-in: a carry held 1 s without progress is re-planned 0.1 m higher
   rate_hz: 10.0
 
 filter:
@@ -53,6 +54,15 @@ perception:
     resolution_m: 0.02       # 75^3 cells over the 1.5 m cube: the free space by the cube and bin is cells wide
     backend: warp
     device: cpu
+  # KNOWN VIOLATION (warned at startup, vlpsa/stack.self_filter_band_violation): perception drops
+  # returns within r_E = 2 cm cover + 2 cm = 4 cm of a robot sample (7 cm along camera rays), but
+  # the barrier keeps samples only poisson.core.epsilon_m = 2 cm from the map, so an obstacle 2-4 cm
+  # from the arm is invisible (seed 0: the ball grazes the hand at the bin). A consistent set
+  # (sim.grasp_cover_epsilon_m=0.01, perception.self_filter.samples.epsilon_m=0.01,
+  # perception.self_filter.camera_range_margin_m=0, perception.core.flying_pixel_jump_m=0,
+  # poisson.core.epsilon_m=0.03) fixes seed 0's contact but its 3 cm buffer stalls the place
+  # in the bin on seed 7; r_E cannot go below ~3 cm: the FR3 visual meshes the cameras see lie
+  # up to 1.6 cm outside the 1 cm cover of its collision meshes.
   targets:
     pick_margin_m: 0.06      # the cleared box around the cube: room for the open fingers (8 cm)
     place_margin_m: 0.02     # the bin's floor, so the cube can be set down inside its walls

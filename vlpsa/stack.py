@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,6 +25,8 @@ SERVICES: dict[str, str] = {
     "poisson": "services.poisson.node:run",
     "recorder": "services.recorder.node:run",
 }
+log = logging.getLogger(__name__)
+
 # Services that are not in the lockstep loop (they observe, never gate a step).
 OBSERVERS: frozenset[str] = frozenset({"sim", "recorder"})
 
@@ -58,6 +61,13 @@ class StackConfig:
             raise ConfigError(f"robot: must be a plain name, got {self.robot!r}")
         if self.clock.lockstep and self.sim.core.physics_dt_s > self.clock.control_dt_s:
             raise ConfigError("sim.core.physics_dt_s: must not exceed clock.control_dt_s")
+        self._check_self_filter_band()
+
+    def _check_self_filter_band(self) -> None:
+        """Warn when perception's blind band about the robot is wider than the field's buffer."""
+        problem = self_filter_band_violation(self)
+        if problem is not None:
+            log.warning("%s", problem)
 
     @property
     def participants(self) -> tuple[str, ...]:
@@ -67,6 +77,30 @@ class StackConfig:
     @property
     def launched(self) -> tuple[str, ...]:
         return self.launch if self.launch is not None else self.services
+
+
+def self_filter_band_violation(stack: StackConfig) -> str | None:
+    """Why perception's blind band about the robot is not inside the field's buffer, or None.
+
+    Perception discards every return within r_E of a robot (or held-object)
+    sample, and a camera's up to r_E + camera_range_margin_m along its ray;
+    the barrier keeps each sample only poisson.core.epsilon_m from what the map
+    holds. An obstacle the barrier lets come closer than the band is dropped
+    from the map as it nears, and the barrier then lets it reach the robot.
+    Only a stack whose barrier uses the field can violate it.
+    """
+    if not (stack.filter.core.barrier.enabled and {"perception", "poisson"} <= set(stack.services)):
+        return None
+    band = stack.perception.self_filter.blind_band_m(stack.sim.grasp_cover_epsilon_m)
+    buffer = stack.poisson.core.epsilon_m
+    if band <= buffer + 1e-9:
+        return None
+    return (
+        f"perception.self_filter: returns up to {band:.4f} m from a robot sample are discarded "
+        "(epsilon_e_m or max(samples.epsilon_m, sim.grasp_cover_epsilon_m) + motion_margin_m "
+        f"+ camera_range_margin_m), more than poisson.core.epsilon_m = {buffer:.4f} m: an obstacle "
+        "the barrier lets in between is invisible to perception"
+    )
 
 
 def load_stack(path: str | Path | None, overrides: list[str] | None = None) -> StackConfig:

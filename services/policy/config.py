@@ -45,6 +45,14 @@ class ScriptedConfig:
         place_tolerance_m: how close to the place pose before the gripper opens.
         via_tolerance_m: how close to every other knot (pre-grasp, lift, carry, retreat).
         leg_timeout_s: how long past its nominal duration a leg may take before the plan fails.
+        stall_timeout_s: a transfer leg (more horizontal than vertical, not descending) whose
+            TCP has not come `stall_progress_m` closer to its target for this long is stalled
+            (a safety filter holding the arm in front of an obstacle): it is re-planned higher.
+        stall_progress_m: the progress (m) that resets the stall clock.
+        replan_raise_m: how much higher (m) each re-plan puts the stalled leg's target; the arm
+            first climbs straight up from where it stalls. 0 (the default) disables re-planning.
+        max_replans: re-plans per episode; a stall after the last one runs on to `leg_timeout_s`.
+        max_tcp_z_m: world z (m) no re-planned knot exceeds (the reachable workspace's top).
     """
 
     horizon: int = 16
@@ -61,6 +69,11 @@ class ScriptedConfig:
     place_tolerance_m: float = 0.02
     via_tolerance_m: float = 0.03
     leg_timeout_s: float = 5.0
+    stall_timeout_s: float = 1.0
+    stall_progress_m: float = 0.01
+    replan_raise_m: float = 0.0
+    max_replans: int = 2
+    max_tcp_z_m: float = 0.6
 
     def __post_init__(self) -> None:
         owner = type(self).__name__
@@ -74,8 +87,16 @@ class ScriptedConfig:
             "place_tolerance_m",
             "via_tolerance_m",
             "leg_timeout_s",
+            "stall_timeout_s",
+            "stall_progress_m",
         ):
             _require_positive(owner, name, getattr(self, name))
+        if not (isinstance(self.max_replans, int) and not isinstance(self.max_replans, bool)):
+            raise ConfigError(f"{owner}.max_replans must be an int >= 0, got {self.max_replans!r}")
+        if self.max_replans < 0:
+            raise ConfigError(f"{owner}.max_replans must be an int >= 0, got {self.max_replans!r}")
+        if not math.isfinite(self.max_tcp_z_m):
+            raise ConfigError(f"{owner}.max_tcp_z_m must be finite, got {self.max_tcp_z_m!r}")
         for name in (
             "approach_height_m",
             "carry_height_m",
@@ -83,6 +104,7 @@ class ScriptedConfig:
             "retreat_height_m",
             "grasp_dwell_s",
             "release_dwell_s",
+            "replan_raise_m",
         ):
             _require_non_negative(owner, name, getattr(self, name))
 

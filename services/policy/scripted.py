@@ -6,7 +6,9 @@ lines between a few task waypoints and emits EE_POSE_ABS chunks
 re-plans from each observation, it is closed-loop on progress: it moves on to
 the next waypoint only once the measured TCP has reached the current one, so
 a safety filter that slows or diverts the arm delays the plan instead of
-making the gripper close in mid-air.
+making the gripper close in mid-air. When a transfer leg stalls (the filter
+holds the arm in front of an obstacle it ignores), it re-plans that leg
+higher, as a VLA would try another way round.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -27,6 +29,7 @@ logger = logging.getLogger(__name__)
 GRIPPER_OPEN = 0.0
 GRIPPER_CLOSED = 1.0
 _TIME_SLACK_S = 1e-9
+_LEVEL_TOLERANCE_M = 0.01  # a transfer leg may end this much lower than it starts
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -36,7 +39,9 @@ class Waypoint:
     Position is linear in time between knots; `gripper` is a step, commanded
     once this knot is reached. `tolerance_m` is how close the measured TCP must
     come to `position` for the knot to count as reached; None for a dwell knot
-    (and the start), which is reached when its time has passed.
+    (and the start), which is reached when its time has passed. `speed_m_s` is
+    the speed of the move into it (None for a dwell or the start), so a
+    re-planned leg can be re-timed.
     """
 
     name: str
@@ -44,6 +49,7 @@ class Waypoint:
     position: np.ndarray
     gripper: float
     tolerance_m: float | None = None
+    speed_m_s: float | None = None
 
 
 def top_down_quat(yaw_rad: float) -> np.ndarray:
@@ -112,9 +118,54 @@ def build_plan(start: Pose, task: TaskSpec, config: ScriptedConfig) -> tuple[Way
     knots = [Waypoint(name="start", time_s=0.0, position=here, gripper=GRIPPER_OPEN)]
     for name, target, speed, dwell_s, gripper, tolerance in legs:
         t += dwell_s if speed is None else float(np.linalg.norm(target - here)) / speed
-        knots.append(Waypoint(name=name, time_s=t, position=target, gripper=gripper, tolerance_m=tolerance))
+        knots.append(
+            Waypoint(
+                name=name, time_s=t, position=target, gripper=gripper, tolerance_m=tolerance, speed_m_s=speed
+            )
+        )
         here = target
     return tuple(knots)
+
+
+def is_transfer(start: np.ndarray, target: np.ndarray) -> bool:
+    """A leg start -> target (3,) m that moves more horizontally than vertically and does not descend."""
+    step = np.asarray(target, dtype=float) - np.asarray(start, dtype=float)
+    return bool(np.linalg.norm(step[:2]) > abs(step[2]) and step[2] >= -_LEVEL_TOLERANCE_M)
+
+
+def raise_leg(
+    knots: tuple[Waypoint, ...], leg: int, tcp: np.ndarray, plan_t: float, raise_m: float, max_z_m: float
+) -> tuple[Waypoint, ...] | None:
+    """The plan with leg `leg` re-planned higher from the stalled TCP (3,), or None at the ceiling.
+
+    Knots 0..leg-1 stay; then "stalled" (a dwell knot at `tcp`, at plan time
+    `plan_t`), "climb" (straight up to the new height), knot `leg` raised to
+    min(its z + raise_m, max_z_m), and the later knots unchanged in place,
+    each re-timed: a move at its own speed over its new length, a dwell for
+    its old duration.
+    """
+    target = knots[leg]
+    z = min(float(target.position[2]) + raise_m, max_z_m)
+    if target.speed_m_s is None or z <= float(target.position[2]) + 1e-6:
+        return None
+    here = np.asarray(tcp, dtype=float).copy()
+    before = knots[leg - 1]
+    stalled = Waypoint(name="stalled", time_s=plan_t, position=here, gripper=before.gripper)
+    climb = replace(
+        target, name="climb", position=np.array([here[0], here[1], max(here[2], z)]), gripper=before.gripper
+    )
+    raised = replace(target, position=np.array([target.position[0], target.position[1], z]))
+    later = knots[leg + 1 :]
+    dwells = [k.time_s - p.time_s for p, k in zip(knots[leg:-1], later, strict=True)]
+    out = [*knots[:leg], stalled]
+    for knot, dwell_s in zip((climb, raised, *later), (0.0, 0.0, *dwells), strict=True):
+        prev = out[-1]
+        if knot.speed_m_s is None:
+            duration = dwell_s
+        else:
+            duration = float(np.linalg.norm(knot.position - prev.position)) / knot.speed_m_s
+        out.append(replace(knot, time_s=prev.time_s + duration))
+    return tuple(out)
 
 
 def sample_plan(knots: tuple[Waypoint, ...], times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -168,6 +219,9 @@ class ScriptedPickPlace(PolicyBackend):
         self._hold: np.ndarray | None = None
         self._failure: str | None = None
         self._quat = top_down_quat(0.0)
+        self._replans = 0
+        self._best_m = math.inf  # the current leg's closest approach to its target so far
+        self._best_s = 0.0  # when it was last improved by stall_progress_m
 
     @property
     def config(self) -> ScriptedConfig:
@@ -179,6 +233,7 @@ class ScriptedPickPlace(PolicyBackend):
         self._plan = None
         self._hold, self._failure = None, None
         self._quat = top_down_quat(grasp_yaw(task))
+        self._replans = 0
 
     def act(self, obs: RobotObservation) -> ActionChunk:
         """The next `horizon` actions of the current leg from `obs.time_s` (class docstring).
@@ -196,8 +251,8 @@ class ScriptedPickPlace(PolicyBackend):
         tcp = np.asarray(obs.tcp_pose.position, dtype=float)
         if self._plan is None:
             self._plan = build_plan(obs.tcp_pose, self._task, self._config)
-            self._plan_start_s = self._leg_start_s = now
-            self._leg = 1
+            self._plan_start_s = now
+            self._start_leg(1, now)
             logger.info(
                 "scripted plan for %r: %d knots over %.2f s (nominal)",
                 self._task.prompt,
@@ -239,8 +294,9 @@ class ScriptedPickPlace(PolicyBackend):
                     nominal_s,
                     distance,
                 )
-                self._leg += 1
-                self._leg_start_s = now
+                self._start_leg(self._leg + 1, now)
+                continue
+            if self._stalled(now, distance) and self._replan(now, tcp):
                 continue
             if elapsed > nominal_s + self._config.leg_timeout_s:
                 self._failure = (
@@ -250,6 +306,49 @@ class ScriptedPickPlace(PolicyBackend):
                 self._hold = tcp.copy()
                 logger.error("scripted plan failed: %s; holding the TCP at %s", self._failure, tcp.round(3))
             break
+
+    def _start_leg(self, leg: int, now: float) -> None:
+        self._leg, self._leg_start_s = leg, now
+        self._best_m, self._best_s = math.inf, now
+
+    def _stalled(self, now: float, distance: float) -> bool:
+        """Track the leg's progress; True once it made none (stall_progress_m) for stall_timeout_s."""
+        cfg = self._config
+        if distance < self._best_m - cfg.stall_progress_m:
+            self._best_m, self._best_s = distance, now
+        return now - self._best_s >= cfg.stall_timeout_s
+
+    def _replan(self, now: float, tcp: np.ndarray) -> bool:
+        """Re-plan a stalled transfer leg higher (`raise_leg`); False when it may not be."""
+        knots, cfg = self._plan, self._config
+        assert knots is not None
+        start, target = knots[self._leg - 1], knots[self._leg]
+        if cfg.replan_raise_m <= 0.0 or self._replans >= cfg.max_replans:
+            return False
+        if not is_transfer(start.position, target.position):
+            return False
+        plan_t = start.time_s + min(now - self._leg_start_s, target.time_s - start.time_s)
+        plan = raise_leg(knots, self._leg, tcp, plan_t, cfg.replan_raise_m, cfg.max_tcp_z_m)
+        if plan is None:
+            return False
+        self._plan, self._replans = plan, self._replans + 1
+        z = float(plan[self._leg + 2].position[2])
+        logger.warning(
+            "stalled on the way to %r at t=%.2f s, TCP %s, %.3f m from it: re-plan %d climbs to z=%.3f m",
+            target.name,
+            now,
+            tcp.round(3),
+            float(np.linalg.norm(tcp - target.position)),
+            self._replans,
+            z,
+        )
+        self._start_leg(self._leg + 1, now)
+        return True
+
+    @property
+    def replans(self) -> int:
+        """How many times this episode's plan was re-planned after a stall."""
+        return self._replans
 
     def _reference(self, now: float) -> tuple[np.ndarray, np.ndarray | float]:
         """Positions (T, 3) m and gripper command(s) of the chunk starting at `now`."""

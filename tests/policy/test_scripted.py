@@ -310,3 +310,89 @@ def test_config_validation_names_field_and_value() -> None:
         ScriptedConfig(grasp_tolerance_m=0.0)
     with pytest.raises(ConfigError, match=r"ScriptedConfig\.leg_timeout_s"):
         ScriptedConfig(leg_timeout_s=-1.0)
+    with pytest.raises(ConfigError, match=r"ScriptedConfig\.max_replans .* got -1"):
+        ScriptedConfig(max_replans=-1)
+    with pytest.raises(ConfigError, match=r"ScriptedConfig\.stall_timeout_s"):
+        ScriptedConfig(stall_timeout_s=0.0)
+    with pytest.raises(ConfigError, match=r"ScriptedConfig\.replan_raise_m"):
+        ScriptedConfig(replan_raise_m=-0.1)
+
+
+def _post(top_z: float, y_face: float = 0.0):
+    """A filter holding the arm at a post's face: the TCP may not cross y = y_face downwards below top_z."""
+    last = {"y": START.position[1]}
+
+    def held(t: float, commanded: np.ndarray) -> np.ndarray:
+        out = np.asarray(commanded, dtype=float).copy()
+        if out[2] < top_z and last["y"] >= y_face > out[1]:
+            out[1] = y_face
+            held.first_s = min(held.first_s, t)  # type: ignore[attr-defined]
+        last["y"] = out[1]
+        return out
+
+    held.first_s = math.inf  # type: ignore[attr-defined]
+
+    return held
+
+
+def test_a_carry_held_at_an_obstacle_is_replanned_higher_and_the_task_completes() -> None:
+    """The carry (y 0.2 -> -0.3 at z 0.3) is held at a post face y = 0 up to z 0.35: one re-plan clears it."""
+    assert ScriptedConfig().replan_raise_m == 0.0  # opt-in
+    cfg = ScriptedConfig(replan_raise_m=0.1)
+    policy = ScriptedPickPlace(cfg)
+    policy.reset(_task())
+    carry_z = OBJECT[2] + cfg.carry_height_m
+    post = _post(carry_z + 0.05)
+    rel, rows, heading = _track(policy, 0.0, 20.0, post)
+    knots = _by_name(policy.plan_waypoints())
+    assert policy.replans == 1 and policy.failure is None and policy.finished
+    names = [k.name for k in policy.plan_waypoints()]
+    assert names[names.index("lift") :] == [
+        "lift", "stalled", "climb", "above_place", "place", "released", "retreat"
+    ]  # fmt: skip
+    stalled = knots["stalled"].position
+    assert stalled[1] == pytest.approx(0.0)  # where the arm was held
+    np.testing.assert_allclose(knots["climb"].position, [stalled[0], 0.0, carry_z + cfg.replan_raise_m])
+    np.testing.assert_allclose(knots["above_place"].position, [PLACE[0], PLACE[1], carry_z + 0.1])
+    np.testing.assert_allclose(
+        knots["place"].position, [PLACE[0], PLACE[1], PLACE[2] + cfg.place_clearance_m]
+    )
+    # Re-timed at the plan's speed: climb 0.1 m, carry to the raised knot, the longer descent.
+    times = {k.name: k.time_s for k in policy.plan_waypoints()}
+    assert times["climb"] - times["stalled"] == pytest.approx(0.1 / cfg.speed_m_s)
+    descent = carry_z + 0.1 - PLACE[2] - cfg.place_clearance_m
+    assert times["place"] - times["above_place"] == pytest.approx(descent / cfg.approach_speed_m_s)
+    assert times["released"] - times["place"] == pytest.approx(cfg.release_dwell_s)
+    # The re-plan came after one stall timeout of no progress, with the cube still held.
+    at_stall = rel[heading.index("climb")]
+    assert at_stall - post.first_s == pytest.approx(cfg.stall_timeout_s, abs=0.25)
+    climbing = np.array([h == "climb" for h in heading])
+    np.testing.assert_allclose(rows[climbing, :2], np.broadcast_to(stalled[:2], (int(climbing.sum()), 2)))
+    assert np.all(rows[climbing, 7] == 1.0)
+    opening = int(np.argmax((rows[:, 7] == 0.0) & (rel > rel[heading.index("lift")])))
+    np.testing.assert_allclose(rows[opening, :3], knots["place"].position, atol=0.02)
+
+
+def test_replans_stop_at_max_replans_and_the_ceiling_then_the_leg_times_out() -> None:
+    cfg = ScriptedConfig(max_replans=3, replan_raise_m=0.1, max_tcp_z_m=0.45, leg_timeout_s=3.0)
+    policy = ScriptedPickPlace(cfg)
+    policy.reset(_task())
+    _track(policy, 0.0, 30.0, _post(1.0))  # a wall no re-plan clears
+    heights = [k.position[2] for k in policy.plan_waypoints() if k.name == "above_place"]
+    assert policy.replans == 2  # 0.35 -> 0.45 (the ceiling) -> no higher: the third may not
+    assert heights == [pytest.approx(0.45)]
+    assert policy.failure is not None and "'above_place'" in policy.failure
+    assert not policy.finished
+
+
+def test_no_replan_when_disabled_or_on_a_descent() -> None:
+    """raise 0 turns it off; a held descent (the grasp) is never re-planned, it times out as before."""
+    policy = ScriptedPickPlace(ScriptedConfig(replan_raise_m=0.0, leg_timeout_s=2.0))
+    policy.reset(_task())
+    _track(policy, 0.0, 15.0, _post(1.0))
+    assert policy.replans == 0 and "'above_place'" in (policy.failure or "")
+    policy = ScriptedPickPlace(ScriptedConfig(replan_raise_m=0.1, leg_timeout_s=2.0))
+    policy.reset(_task())
+    floor = OBJECT[2] + 0.056
+    _track(policy, 0.0, 10.0, lambda t, c: np.array([c[0], c[1], max(c[2], floor)]))
+    assert policy.replans == 0 and "'grasp'" in (policy.failure or "")
