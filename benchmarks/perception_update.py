@@ -2,9 +2,12 @@
 
 The frames are the sim's (pick_place_clutter, both 320x240 cameras and the
 16 x 360 LiDAR) with the arm reaching into view, integrated by LiveMap with
-self-filtering on (1209 robot samples) and the task's targets kept free: the
-whole per-frame update of the node (joint-state interpolation, samples,
-exclusion, hits, forward-projection clearing).
+self-filtering on (the default robot sample set, about 1400 samples) and the
+task's targets kept free: the whole per-frame update of the node (joint-state
+interpolation, samples, exclusion, hits, forward-projection clearing). The
+warp backend runs its default update (culled on the CPU). For the paper-sized
+sensors (2 x 640x480 + 128-beam LiDAR, 150^3) and the rate goals, see
+`vlpsa bench perception`.
 
 Grids: "deploy" is deploy/sim.yaml's perception grid (the default extent at
 4 cm: 38^3 cells), "2 cm" the same extent at 2 cm (75^3), "paper" the default

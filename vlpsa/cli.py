@@ -181,6 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench = p.add_subparsers(dest="bench", required=True)
     bench_poisson.add_parser(bench)
     bench_filter.add_parser(bench)
+    importlib.import_module("vlpsa.bench_perception").add_parser(bench)
     return parser
 
 

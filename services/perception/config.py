@@ -42,6 +42,19 @@ class OccupancyConfig:
     [min_log_odds, max_log_odds]. A cell is occupied when its probability
     exceeds `occupied_probability`.
 
+    The log-odds trade-off (defaults: hit 0.85, miss -0.4, clamp [-2, 1.9],
+    occupied above logit(0.7) = 0.847). Leaving: a saturated cell (1.9) is free
+    after 3 misses (1.9 - 3 * 0.4 = 0.7), not after 2 (1.1), so an obstacle
+    that leaves is cleared within 3 frames of one sensor; `max_log_odds` is what
+    sets that count (OctoMap's 3.5 took 7). Arriving: one hit marks an unknown
+    cell (0.85 > 0.847); a saturated free cell (-2) needs 4 hits, so one or two
+    stray returns in seen-free space mark nothing. Noise: a cell hit in a
+    fraction f of the frames and seen through in the rest drifts up when
+    f > 0.4 / (0.85 + 0.4) = 0.32; keeping |miss| < hit also keeps a surface
+    cell that one sensor hits and another clears (a LiDAR beam grazing over a
+    table cell) rising, by 0.45 a round. A larger |miss| clears faster but loses
+    such cells; a larger max remembers longer but clears slower.
+
     Attributes:
         min_corner_m: (3,) m, the grid's min corner (not a cell centre).
         size_m: (3,) m, the least extent the grid covers.
@@ -53,7 +66,18 @@ class OccupancyConfig:
         occupied_probability: a cell is occupied when its probability exceeds this.
         max_range_m: depth / range cut-off (m) of a frame that does not give its own.
         clear_margin_m: epsilon_c (m), how far beyond a cell centre the surfaces of its
-            footprint must lie for the cell to be cleared.
+            footprint must lie for the cell to be cleared. It must exceed the range
+            noise (a surface cell is never cleared by its own noisy returns); cells
+            within about epsilon_c in front of a surface are never cleared, so range
+            noise that reaches them leaves them occupied (2 cm: measured fine at
+            sigma ~4 mm, 2 cm cells; smaller at 1 cm cells with low noise).
+        flying_pixel_jump_m: a depth pixel unlike each of its valid 4-neighbours by more
+            than this (m) is a flying pixel (a mixed return at a silhouette) and counts
+            as invalid (services.perception.sensor_frames.flying_pixels); 0 keeps all.
+            Without it, flying pixels at the arm's silhouette, beyond the camera
+            ellipsoid, mark free cells that the moving arm then reaches. Keep it at most
+            SelfFilterConfig.camera_range_margin_m, so that a flying pixel it keeps near
+            the arm lies in the ellipsoid. Cost: a structure one pixel wide is dropped.
         max_footprint_px: a cell whose footprint spans more pixels (or beams) than this
             along an axis is not cleared (it is too close to the sensor to judge).
         backend: "warp" (perception/kernels, compiled; the default) or "numpy" (the reference
@@ -68,10 +92,11 @@ class OccupancyConfig:
     hit_log_odds: float = 0.85
     miss_log_odds: float = -0.4
     min_log_odds: float = -2.0
-    max_log_odds: float = 3.5
+    max_log_odds: float = 1.9
     occupied_probability: float = 0.7
     max_range_m: float = 3.0
     clear_margin_m: float = 0.02
+    flying_pixel_jump_m: float = 0.03
     max_footprint_px: int = 32
     backend: str = "warp"
     device: str = "cpu"
@@ -98,6 +123,7 @@ class OccupancyConfig:
             )
         _finite(owner, "max_range_m", self.max_range_m, low=0.0)
         _finite(owner, "clear_margin_m", self.clear_margin_m, low=0.0, strict=False)
+        _finite(owner, "flying_pixel_jump_m", self.flying_pixel_jump_m, low=0.0, strict=False)
         if not (isinstance(self.max_footprint_px, int) and self.max_footprint_px >= 1):
             raise ConfigError(f"{owner}.max_footprint_px must be an int >= 1, got {self.max_footprint_px!r}")
         if self.backend not in GRID_BACKENDS:
@@ -167,6 +193,31 @@ class SelfFilterConfig:
         _finite(owner, "joint_history_s", self.joint_history_s, low=0.0)
         _finite(owner, "max_extrapolation_s", self.max_extrapolation_s, low=0.0, strict=False)
 
+    def exclusion_radius_bound_m(self, held_cover_radius_m: float = 0.0) -> float:
+        """The largest r_E this config can give (m): what LiveMap uses, bounded without building samples.
+
+        epsilon_E is `epsilon_e_m` when set, else the larger of the samples'
+        cover radius (at most `samples.epsilon_m`, a proven bound) and a held
+        object's `held_cover_radius_m`; r_E adds `motion_margin_m`. Returns 0
+        when the filter is off (nothing is discarded).
+        """
+        if not self.enabled:
+            return 0.0
+        epsilon = self.epsilon_e_m
+        if epsilon is None:
+            epsilon = max(self.samples.epsilon_m, held_cover_radius_m)
+        return epsilon + self.motion_margin_m
+
+    def blind_band_m(self, held_cover_radius_m: float = 0.0) -> float:
+        """How far from a sample (m) a return may be discarded: the camera ellipsoid's long semi-axis.
+
+        r_E + camera_range_margin_m (`exclusion_radius_bound_m`); the LiDAR shadow
+        discards nothing nearer the sensor than r_E in front of a sample. 0 when off.
+        """
+        if not self.enabled:
+            return 0.0
+        return self.exclusion_radius_bound_m(held_cover_radius_m) + self.camera_range_margin_m
+
 
 @dataclass(frozen=True, kw_only=True)
 class TargetClearingConfig:
@@ -230,13 +281,23 @@ class HeldObjectConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class PerceptionNodeConfig:
-    """The perception service: the map, its filters and its publishing rate."""
+    """The perception service: the map, its filters, its publishing rate and its input checks.
+
+    Attributes:
+        max_invalid_fraction: a frame with more NaN, inf or negative values than this
+            fraction of its pixels (beams) is rejected whole ("invalid_returns"); below
+            it those values are counted and never used.
+    """
 
     core: OccupancyConfig = field(default_factory=OccupancyConfig)
     self_filter: SelfFilterConfig = field(default_factory=SelfFilterConfig)
     targets: TargetClearingConfig = field(default_factory=TargetClearingConfig)
     held_object: HeldObjectConfig = field(default_factory=HeldObjectConfig)
     publish_rate_hz: float = 10.0
+    max_invalid_fraction: float = 0.5
 
     def __post_init__(self) -> None:
         require_positive(self, "publish_rate_hz")
+        f = self.max_invalid_fraction
+        if not (isinstance(f, int | float) and 0.0 <= f <= 1.0):
+            raise ConfigError(f"PerceptionNodeConfig.max_invalid_fraction must be in [0, 1], got {f!r}")

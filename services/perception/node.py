@@ -15,6 +15,7 @@ from services.perception.codec import (
     occupancy_msg,
 )
 from services.perception.live_map import REJECT_MALFORMED, FrameReport, LiveMap
+from services.perception.sensor_frames import DepthFrame, LidarFrame
 from vlpsa.errors import DecodeError
 from vlpsa.runtime import topics
 from vlpsa.runtime.bus import Bus
@@ -26,6 +27,35 @@ from vlpsa.v1 import episode_pb2, filter_pb2, robot_pb2, sensors_pb2
 
 log = logging.getLogger(__name__)
 
+REJECT_BAD_SIZE = "bad_size"
+REJECT_NO_CALIBRATION = "no_calibration"
+REJECT_INVALID = "invalid_returns"
+
+
+def depth_msg_problem(msg: sensors_pb2.DepthImage) -> tuple[str, str] | None:
+    """(reason, detail) of a depth message that must not be decoded, else None."""
+    img, cal = msg.image, msg.calibration
+    w, h = img.width, img.height
+    if w == 0 or h == 0 or img.step != 4 * w or len(img.data) != 4 * w * h:
+        return REJECT_BAD_SIZE, f"{len(img.data)} bytes for {w}x{h} (step {img.step})"
+    if (cal.width or cal.height) and (cal.width, cal.height) != (w, h):
+        return REJECT_BAD_SIZE, f"image {w}x{h}, calibration {cal.width}x{cal.height}"
+    K = np.asarray(cal.K, dtype=float)
+    if K.size != 9 or not np.all(np.isfinite(K)) or not (K[0] > 0.0 and K[4] > 0.0):
+        return REJECT_NO_CALIBRATION, f"intrinsics K {K.tolist()}"
+    if not msg.HasField("camera_pose"):
+        return REJECT_NO_CALIBRATION, "no camera pose"
+    return None
+
+
+def lidar_msg_problem(msg: sensors_pb2.LidarScan) -> tuple[str, str] | None:
+    """(reason, detail) of a LiDAR message that must not be decoded, else None."""
+    if msg.n_elevation * msg.n_azimuth == 0 or len(msg.ranges) != msg.n_elevation * msg.n_azimuth:
+        return REJECT_BAD_SIZE, f"{len(msg.ranges)} ranges for {msg.n_elevation} x {msg.n_azimuth} beams"
+    if not (msg.HasField("cloud") and msg.cloud.HasField("pose")):
+        return REJECT_NO_CALIBRATION, "no sensor pose"
+    return None
+
 
 class PerceptionService:
     """Integrates every sensor frame into the live map and publishes it at publish_rate_hz.
@@ -35,6 +65,13 @@ class PerceptionService:
     same step (the trigger handlers), and a frame finds the joint state of its
     own stamp. Counters (admin endpoint): frames/<sensor>, rejected/<sensor>/<reason>,
     kept/<sensor>, self/<sensor>, target/<sensor>, update_ms/<sensor> (last).
+
+    Bad input is rejected per frame, counted under its reason, and never reaches
+    the map (which keeps its last state): REJECT_BAD_SIZE (image bytes or the
+    calibration's size disagree with width x height), REJECT_NO_CALIBRATION (no or
+    zero intrinsics, no sensor pose), REJECT_INVALID (more NaN / inf / negative
+    values than `max_invalid_fraction`), REJECT_MALFORMED (anything else the
+    decoder refuses); the map's own reasons (stale, out of order) come from LiveMap.
     """
 
     def __init__(self, stack: StackConfig, bus: Bus, samples: SurfaceSampleSet | None = None) -> None:
@@ -49,6 +86,7 @@ class PerceptionService:
         self.node.subscribe(topics.lidar_scan("*"), self._on_lidar, trigger=True)
         self.node.every(1.0 / cfg.publish_rate_hz, self._publish)
         self._dirty = False
+        self._max_invalid = cfg.max_invalid_fraction
 
     def _on_joint_state(self, msg: robot_pb2.JointState) -> None:
         self.live.add_joint_state(*joint_state_from_msg(msg))
@@ -72,20 +110,45 @@ class PerceptionService:
         log.info("perception: holding %s (%d samples)", grasp.object_name, len(points))
 
     def _on_depth(self, msg: sensors_pb2.DepthImage) -> None:
+        sensor = msg.image.frame_id.removesuffix("_optical") or "camera"
+        if self._reject(sensor, depth_msg_problem(msg)):
+            return
         try:
             frame = depth_from_msg(msg, self.live.map.config.max_range_m)
         except DecodeError:
-            self._malformed(msg.image.frame_id.removesuffix("_optical") or "camera")
+            self._malformed(sensor)
             raise
-        self._count(self.live.integrate_depth(frame))
+        if not self._reject(frame.sensor, self._invalid(frame)):
+            self._count(self.live.integrate_depth(frame))
 
     def _on_lidar(self, msg: sensors_pb2.LidarScan) -> None:
+        sensor = msg.header.frame_id or "lidar"
+        if self._reject(sensor, lidar_msg_problem(msg)):
+            return
         try:
             frame = lidar_from_msg(msg, self.live.map.config.max_range_m)
         except DecodeError:
-            self._malformed(msg.header.frame_id or "lidar")
+            self._malformed(sensor)
             raise
-        self._count(self.live.integrate_lidar(frame))
+        if not self._reject(frame.sensor, self._invalid(frame)):
+            self._count(self.live.integrate_lidar(frame))
+
+    def _invalid(self, frame: DepthFrame | LidarFrame) -> tuple[str, str] | None:
+        values = frame.returns
+        with np.errstate(invalid="ignore"):
+            bad = int(values.size - np.count_nonzero(np.isfinite(values) & (values >= 0.0)))
+        if bad > self._max_invalid * values.size:
+            return REJECT_INVALID, f"{bad} of {values.size} values are NaN, inf or negative"
+        return None
+
+    def _reject(self, sensor: str, problem: tuple[str, str] | None) -> bool:
+        if problem is None:
+            return False
+        reason, detail = problem
+        self.live.count_rejected(sensor, reason)
+        self.node.counters[f"rejected/{sensor}/{reason}"] += 1
+        log.warning("perception: %s frame rejected (%s): %s", sensor, reason, detail)
+        return True
 
     def _malformed(self, sensor: str) -> None:
         self.live.count_rejected(sensor, REJECT_MALFORMED)

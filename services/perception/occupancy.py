@@ -9,7 +9,7 @@ import numpy as np
 from services.perception.backends import Exclusion, GridBackend, ScanStats, make_backend
 from services.perception.config import OccupancyConfig
 from services.perception.grid_cells import cell_centres, hit_cells
-from services.perception.sensor_frames import DepthFrame, LidarFrame
+from services.perception.sensor_frames import DepthFrame, LidarFrame, drop_flying_pixels
 from vlpsa.types import GridLevel
 
 logger = logging.getLogger(__name__)
@@ -37,9 +37,15 @@ class OccupancyMap:
     in the backend `config.backend` names.
     """
 
-    def __init__(self, config: OccupancyConfig | None = None) -> None:
+    def __init__(self, config: OccupancyConfig | None = None, backend: GridBackend | None = None) -> None:
+        """`backend`: a backend built for `config` (or for the map, when config is None), e.g. a
+        WarpBackend with non-default options; None: the one `config.backend` names."""
+        if backend is not None:
+            if config is not None and backend.config != config:
+                raise ValueError("OccupancyMap: the backend was built for another OccupancyConfig")
+            config = backend.config
         self._config = config if config is not None else OccupancyConfig()
-        self._backend: GridBackend = make_backend(self._config)
+        self._backend: GridBackend = backend if backend is not None else make_backend(self._config)
         self._min_corner = np.asarray(self._config.min_corner_m, dtype=float)
         self._last_stamp_s: float | None = None
 
@@ -85,7 +91,11 @@ class OccupancyMap:
         return cell_centres(self._min_corner, self._config.resolution_m, self.shape)
 
     def integrate_depth(self, frame: DepthFrame, exclusion: Exclusion | None = None) -> ScanStats:
-        """Hits from the image's valid, non-excluded pixels; misses where it sees through."""
+        """Hits from the image's valid, non-excluded pixels; misses where it sees through.
+
+        Flying pixels (`sensor_frames.flying_pixels`, config.flying_pixel_jump_m) count as invalid.
+        """
+        frame = drop_flying_pixels(frame, self._config.flying_pixel_jump_m)
         stats = self._backend.integrate_depth(frame, exclusion)
         self._after(frame.sensor, frame.stamp_s, stats)
         return stats

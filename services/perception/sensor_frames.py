@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from functools import cached_property
@@ -185,3 +186,39 @@ class LidarFrame(ReturnImage):
     def returns(self) -> np.ndarray:
         """The range image, (n_elevation, n_azimuth)."""
         return self.ranges
+
+
+def flying_pixels(depth: np.ndarray, jump_m: float) -> np.ndarray:
+    """(H, W) bool: valid pixels unlike every valid 4-neighbour (each differs by more than jump_m).
+
+    A mixed return at a silhouette lies between the foreground and the
+    background on its ray, away from both; a real surface has a neighbour
+    within jump_m. The cost: a structure one pixel wide (a thin rod far away)
+    is dropped too. A pixel with no valid neighbour is kept.
+    """
+    d = np.asarray(depth, dtype=np.float32)
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(d) & (d > 0.0)
+    padded = np.pad(np.where(valid, d, np.nan), 1, constant_values=np.nan)
+    h, w = d.shape
+    near = np.zeros((h, w), dtype=bool)
+    some = np.zeros((h, w), dtype=bool)
+    for dr, dc in ((0, 1), (2, 1), (1, 0), (1, 2)):
+        nb = padded[dr : dr + h, dc : dc + w]
+        has = np.isfinite(nb)
+        some |= has
+        with np.errstate(invalid="ignore"):
+            near |= has & (np.abs(nb - d) <= jump_m)
+    return valid & some & ~near
+
+
+def drop_flying_pixels(frame: DepthFrame, jump_m: float) -> DepthFrame:
+    """The frame with its `flying_pixels` set to NaN (invalid: no hit, blocks clearing); jump_m <= 0: as is"""
+    if jump_m <= 0.0:
+        return frame
+    flying = flying_pixels(frame.depth, jump_m)
+    if not flying.any():
+        return frame
+    depth = frame.depth.copy()
+    depth[flying] = np.nan
+    return dataclasses.replace(frame, depth=depth)

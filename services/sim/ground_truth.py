@@ -13,6 +13,18 @@ centre lies inside. Geoms are read at their current pose in `data`
 (`geom_xpos`, `geom_xmat`), so moving (mocap) obstacles are where the last
 step put them. Shapes: box, sphere, capsule, cylinder, and plane (the solid
 half-space below it); any other type of a non-robot geom raises ValueError.
+
+What the sensors observe (`observed_cells`): the cells that hold a return of
+an exact (noise-free) depth image or LiDAR sweep, i.e. the cells the visible
+surface passes through at a sampled ray. A truth cell that holds none is
+inside an object, behind another one, or on a face turned away from every
+sensor: no map can know it, so map-versus-truth comparisons leave it out.
+
+The robot's halo (`RobotSurface`): every robot geom (visual and collision
+meshes, finger boxes) at its current pose; `near` flags the points within a
+distance of one, by its convex hull (a mesh lies inside its hull, so a point
+within d of the mesh is within d of the hull, and the largest signed distance
+to the hull's face planes is at most that: a conservative test).
 """
 
 from __future__ import annotations
@@ -23,6 +35,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+from scipy.spatial import ConvexHull
 
 from vlpsa.types import GridLevel
 
@@ -215,3 +228,76 @@ def occupancy_grid(
             occupied, grid, int(model.geom_type[g]), model.geom_size[g], data.geom_xpos[g], rotation, inflate
         )
     return GridLevel(origin=grid.origin_m, spacing_m=grid.spacing_m, values=occupied)
+
+
+def observed_cells(points_world: np.ndarray, grid: VoxelGrid) -> np.ndarray:
+    """(grid.shape) bool: the cells holding any of the points (N, 3) m (half-open cells, floor rounding)."""
+    points = np.asarray(points_world, dtype=float).reshape(-1, 3)
+    points = points[np.all(np.isfinite(points), axis=1)]
+    cells = np.floor((points - np.asarray(grid.min_corner_m, dtype=float)) / grid.spacing_m).astype(np.int64)
+    inside = np.all((cells >= 0) & (cells < np.asarray(grid.shape)), axis=1)
+    out = np.zeros(grid.shape, dtype=bool)
+    out[tuple(cells[inside].T)] = True
+    return out
+
+
+def depth_points_world(depth: np.ndarray, K: np.ndarray, world_T_camera: np.ndarray) -> np.ndarray:
+    """(M, 3) world points of a z-depth image's returns (> 0), pixel centres at integer (u, v)."""
+    v, u = np.nonzero(np.asarray(depth) > 0.0)
+    z = np.asarray(depth, dtype=float)[v, u]
+    cam = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+    return cam @ world_T_camera[:3, :3].T + world_T_camera[:3, 3]
+
+
+class RobotSurface:
+    """The robot's geoms (`robot_bodies`) as convex hulls in their geom frames, posed from `data`.
+
+    Args:
+        model: the MuJoCo model.
+        robot_root: the robot's root body.
+        extra_bodies: more bodies to count as the robot (e.g. a held object).
+    """
+
+    def __init__(
+        self, model: mujoco.MjModel, robot_root: str = "base", extra_bodies: Collection[str] = ()
+    ) -> None:
+        bodies = robot_bodies(model, robot_root) | {model.body(n).id for n in extra_bodies}
+        self.geoms: list[int] = []
+        self._planes: list[np.ndarray] = []  # (F, 4): n . x + c, <= 0 inside, |n| = 1
+        for g in range(model.ngeom):
+            if int(model.geom_bodyid[g]) not in bodies:
+                continue
+            kind = int(model.geom_type[g])
+            if kind == int(mujoco.mjtGeom.mjGEOM_MESH):
+                mesh = int(model.geom_dataid[g])
+                start, count = int(model.mesh_vertadr[mesh]), int(model.mesh_vertnum[mesh])
+                vertices = np.asarray(model.mesh_vert[start : start + count], dtype=float)
+                planes = ConvexHull(vertices, qhull_options="QJ").equations
+            elif kind == _BOX:
+                h = model.geom_size[g][:3]
+                normals = np.vstack([np.eye(3), -np.eye(3)])
+                planes = np.column_stack([normals, -np.concatenate([h, h])])
+            else:
+                raise ValueError(
+                    f"robot geom {model.geom(g).name!r}: type {mujoco.mjtGeom(kind).name} unsupported"
+                )
+            self.geoms.append(g)
+            self._planes.append(planes)
+        self._rbound = np.array([model.geom_rbound[g] for g in self.geoms])
+
+    def near(self, data: mujoco.MjData, points_world: np.ndarray, distance_m: float) -> np.ndarray:
+        """(P,) bool: points (P, 3) m inside a geom's hull or within `distance_m` of one (a superset)."""
+        points = np.asarray(points_world, dtype=float).reshape(-1, 3)
+        out = np.zeros(len(points), dtype=bool)
+        if len(points) == 0:
+            return out
+        centres = data.geom_xpos[self.geoms]
+        gap = np.linalg.norm(points[:, None, :] - centres[None, :, :], axis=2)
+        candidates = gap <= self._rbound[None, :] + distance_m
+        for column in np.flatnonzero(candidates.any(axis=0)):
+            g, rows = self.geoms[column], np.flatnonzero(candidates[:, column])
+            local = (points[rows] - data.geom_xpos[g]) @ data.geom_xmat[g].reshape(3, 3)
+            planes = self._planes[column]
+            signed = (local @ planes[:, :3].T + planes[:, 3]).max(axis=1)
+            out[rows[signed <= distance_m]] = True
+        return out

@@ -1,15 +1,29 @@
-"""Simulated sensors: pinhole depth cameras (OpenGL) and a ray-cast LiDAR.
+"""Simulated sensors: pinhole depth cameras (OpenGL) and a ray-cast LiDAR, with an optional noise model.
 
 Frames use the optical convention: x right, y down, z forward. MuJoCo
 cameras look along their -z axis with +y up, so
 `R_optical = R_mujoco @ diag(1, -1, -1)`.
+
+Noise (`RangeNoiseConfig`, off by default: the sensors render exact geometry).
+Every valid return r (> 0) gets Gaussian range noise of standard deviation
+sigma(r) = sigma_m + sigma_quadratic_per_m * r^2 (a constant floor plus the
+depth-squared growth of stereo and structured-light depth). Depth images also
+get flying pixels: a pixel whose 4-neighbour's depth differs by more than
+`flying_edge_m` (both valid) is, with probability `flying_probability`,
+replaced by a blend a * d_near + (1 - a) * d_far of the nearer and farther
+depth of that edge, a ~ U(0, 1): a point on the pixel's ray between the
+foreground and the background, as mixed returns at silhouettes give. Noise is
+applied before the range cut-off, so a return pushed past max range becomes
+no return (0), and one pushed to <= 0 too.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import logging
 import math
+import zlib
 from dataclasses import dataclass
 from typing import Any
 
@@ -61,6 +75,109 @@ class LidarScan:
     ranges: np.ndarray
     points: np.ndarray
     world_T_sensor: np.ndarray  # noqa: N815
+
+
+@dataclass(frozen=True, kw_only=True)
+class RangeNoiseConfig:
+    """Range noise of a depth camera or LiDAR (module docstring); the defaults add none.
+
+    Attributes:
+        sigma_m: constant part of the range noise's standard deviation (m).
+        sigma_quadratic_per_m: growth with range: sigma += this * r^2 (1/m).
+        flying_probability: chance that a depth-edge pixel is a flying pixel (cameras only).
+        flying_edge_m: depth jump between 4-neighbours (m) that makes an edge.
+        seed: seed of the noise generator (each sensor draws its own stream from it).
+    """
+
+    sigma_m: float = 0.0
+    sigma_quadratic_per_m: float = 0.0
+    flying_probability: float = 0.0
+    flying_edge_m: float = 0.05
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("sigma_m", "sigma_quadratic_per_m"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"RangeNoiseConfig.{name}: expected a finite number >= 0, got {value!r}")
+        p = self.flying_probability
+        if not (isinstance(p, int | float) and 0.0 <= p <= 1.0):
+            raise ValueError(f"RangeNoiseConfig.flying_probability: expected a number in [0, 1], got {p!r}")
+        edge = self.flying_edge_m
+        if not (isinstance(edge, int | float) and math.isfinite(edge) and edge > 0.0):
+            raise ValueError(f"RangeNoiseConfig.flying_edge_m: expected a finite number > 0, got {edge!r}")
+
+    @property
+    def enabled(self) -> bool:
+        return self.sigma_m > 0.0 or self.sigma_quadratic_per_m > 0.0 or self.flying_probability > 0.0
+
+
+def add_range_noise(
+    values: np.ndarray, noise: RangeNoiseConfig, rng: np.random.Generator, max_range_m: float
+) -> np.ndarray:
+    """A float32 copy of a depth or range image (0 = no return) with Gaussian range noise.
+
+    Returns pushed to <= 0 or past `max_range_m` become 0 (no return).
+    """
+    out = np.asarray(values, dtype=np.float32).copy()
+    valid = out > 0.0
+    r = out[valid].astype(np.float64)
+    sigma = noise.sigma_m + noise.sigma_quadratic_per_m * r * r
+    noisy = r + sigma * rng.standard_normal(r.shape)
+    noisy[(noisy <= 0.0) | (noisy > max_range_m)] = 0.0
+    out[valid] = noisy.astype(np.float32)
+    return out
+
+
+def add_flying_pixels(depth: np.ndarray, noise: RangeNoiseConfig, rng: np.random.Generator) -> np.ndarray:
+    """A float32 copy of a depth image with flying pixels at its depth edges (module docstring)."""
+    out = np.asarray(depth, dtype=np.float32).copy()
+    if noise.flying_probability <= 0.0:
+        return out
+    src = out.copy()
+    h, w = src.shape
+    # The largest valid jump to a 4-neighbour, and that neighbour's depth, per pixel.
+    jump = np.zeros((h, w), dtype=np.float32)
+    other = np.zeros((h, w), dtype=np.float32)
+    for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        nb = np.zeros_like(src)
+        rs, rd = slice(max(dr, 0), h + min(dr, 0)), slice(max(-dr, 0), h + min(-dr, 0))
+        cs, cd = slice(max(dc, 0), w + min(dc, 0)), slice(max(-dc, 0), w + min(-dc, 0))
+        nb[rd, cd] = src[rs, cs]
+        both = (src > 0.0) & (nb > 0.0)
+        d = np.where(both, np.abs(src - nb), 0.0)
+        larger = d > jump
+        jump[larger], other[larger] = d[larger], nb[larger]
+    edge = (jump > noise.flying_edge_m) & (rng.random((h, w)) < noise.flying_probability)
+    a = rng.random(int(np.count_nonzero(edge))).astype(np.float32)
+    near, far = np.minimum(src[edge], other[edge]), np.maximum(src[edge], other[edge])
+    out[edge] = a * near + (1.0 - a) * far
+    return out
+
+
+def noisy_depth(
+    frame: DepthFrame, noise: RangeNoiseConfig, rng: np.random.Generator, max_range_m: float
+) -> DepthFrame:
+    """The frame with flying pixels, then range noise, applied to its depth (module docstring)."""
+    depth = add_range_noise(add_flying_pixels(frame.depth, noise, rng), noise, rng, max_range_m)
+    return dataclasses.replace(frame, depth=depth)
+
+
+def noisy_scan(
+    scan: LidarScan, noise: RangeNoiseConfig, rng: np.random.Generator, max_range_m: float
+) -> LidarScan:
+    """The sweep with range noise on every return (its points moved along their beams to match)."""
+    ranges = add_range_noise(scan.ranges, noise, rng, max_range_m)
+    before, after = scan.ranges.reshape(-1), ranges.reshape(-1)
+    was_hit = before > 0.0
+    scale = after[was_hit] / before[was_hit]
+    points = (scan.points * scale[:, None])[scale > 0.0].astype(np.float32)
+    return dataclasses.replace(scan, ranges=ranges, points=points)
+
+
+def noise_rng(noise: RangeNoiseConfig, sensor: str) -> np.random.Generator:
+    """The noise stream of one sensor: seeded by the config's seed and the sensor's name."""
+    return np.random.default_rng([noise.seed, zlib.crc32(sensor.encode())])
 
 
 def intrinsics(width: int, height: int, fovy_deg: float) -> np.ndarray:
@@ -115,8 +232,12 @@ class OffscreenGL:
 class DepthCamera:
     """Renders metric depth of one scene camera."""
 
-    def __init__(self, model: mujoco.MjModel, spec: CameraSpec, gl: OffscreenGL) -> None:
+    def __init__(
+        self, model: mujoco.MjModel, spec: CameraSpec, gl: OffscreenGL, noise: RangeNoiseConfig | None = None
+    ) -> None:
         self.spec = spec
+        self.noise = noise if noise is not None and noise.enabled else None
+        self._rng = noise_rng(noise, spec.name) if self.noise is not None else None
         self._m, self._gl = model, gl
         self._cam_id = model.camera(spec.name).id
         self.K = intrinsics(spec.width, spec.height, spec.fovy_deg)
@@ -148,13 +269,16 @@ class DepthCamera:
         mujoco.mjr_readPixels(None, self._raw, self._rect, self._gl.context)
         depth = self._linearize(self._raw)
         depth[(depth >= self.spec.max_range_m) | (depth >= 0.999 * self._far)] = 0.0
-        return DepthFrame(
+        frame = DepthFrame(
             camera=self.spec.name,
             time_s=float(data.time),
             depth=np.flipud(depth).copy(),
             K=self.K.copy(),
             world_T_camera=self.world_T_camera(data),
         )
+        if self.noise is None or self._rng is None:
+            return frame
+        return noisy_depth(frame, self.noise, self._rng, self.spec.max_range_m)
 
     def _linearize(self, raw: np.ndarray) -> np.ndarray:
         """Metric z-depth from the reversed-Z depth buffer (near -> 1, far -> 0)."""
@@ -172,8 +296,10 @@ class Lidar:
     meshes, not its visual meshes); the sensor frame is its site's frame.
     """
 
-    def __init__(self, model: mujoco.MjModel, spec: LidarSpec) -> None:
+    def __init__(self, model: mujoco.MjModel, spec: LidarSpec, noise: RangeNoiseConfig | None = None) -> None:
         self.spec = spec
+        self.noise = noise if noise is not None and noise.enabled else None
+        self._rng = noise_rng(noise, spec.name) if self.noise is not None else None
         self._m = model
         self._site = model.site(spec.name).id
         az = 2.0 * np.pi * np.arange(spec.n_azimuth) / spec.n_azimuth
@@ -215,6 +341,9 @@ class Lidar:
         hit = dist > 0
         points = (self.directions[hit] * dist[hit, None]).astype(np.float32)
         ranges = dist.reshape(self.spec.n_elevation, self.spec.n_azimuth).astype(np.float32)
-        return LidarScan(
+        scan = LidarScan(
             name=self.spec.name, time_s=float(data.time), ranges=ranges, points=points, world_T_sensor=T
         )
+        if self.noise is None or self._rng is None:
+            return scan
+        return noisy_scan(scan, self.noise, self._rng, self.spec.max_range_m)

@@ -110,10 +110,10 @@ def test_a_cell_the_moving_ball_left_is_cleared_by_forward_projection(sim: Simul
     before = live.map.log_odds[left].copy()
     _integrate(live, sim)
     assert np.all(live.map.log_odds[left] < before)  # every one seen through at least once
-    # Three hits (both cameras, the LiDAR: L = 2.55) take five misses of 0.4 to fall below
-    # logit(0.7) = 0.85, and only cam_left sees where the ball was: it moved along cam_front's
-    # line of sight.
-    for _ in range(4):
+    # Three hits (both cameras, the LiDAR) saturate at L = 1.9, which three misses of 0.4 take
+    # below logit(0.7) = 0.847, and only cam_left sees where the ball was: it moved along
+    # cam_front's line of sight. So three rounds clear it (the first one above).
+    for _ in range(2):
         _integrate(live, sim)
     assert not live.map.occupied()[left].any()
     assert live.map.occupied()[_band(live, moved)].mean() > 0.3  # and the ball is seen where it is now

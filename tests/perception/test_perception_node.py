@@ -1,7 +1,7 @@
 """The perception node over the in-memory bus: real sim messages in, the self-filtered map out.
 
 Bad input is counted, never integrated: a truncated depth image and a LiDAR
-sweep with the wrong number of ranges (malformed), a depth image stamped 5 s
+sweep with the wrong number of ranges (bad size), a depth image stamped 5 s
 after the newest joint state (stale); NaN pixels are counted as invalid
 returns of an otherwise integrated image.
 """
@@ -117,7 +117,7 @@ def test_the_node_filters_the_arm_counts_bad_frames_and_publishes_the_held_volum
     sim.close()
     assert msg is not None, service.node.counters
     counters = service.node.counters
-    assert counters["rejected/cam_front/malformed"] == 1 and counters["rejected/lidar/malformed"] == 1
+    assert counters["rejected/cam_front/bad_size"] == 1 and counters["rejected/lidar/bad_size"] == 1
     assert counters["rejected/cam_front/stale"] == 1 and counters["frames/cam_left"] == 2
     stats = {s.sensor: s for s in msg.sensors}
     assert stats["cam_front"].rejected_frames == 2 and stats["lidar"].rejected_frames == 1

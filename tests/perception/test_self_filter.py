@@ -155,3 +155,43 @@ def test_an_object_one_sensor_excludes_is_kept_by_another(backend: str) -> None:
     before = both.log_odds[x_cells].copy()
     both.integrate_depth(cam_a, exclusion)
     np.testing.assert_array_equal(both.log_odds[x_cells], before)
+
+
+def test_blind_band_bounds_what_the_live_map_discards() -> None:
+    """r_E bound: epsilon_E (or max(cover, held)) + motion margin; the band adds the camera's margin."""
+    from services.filter.config import SurfaceSamplesConfig
+    from services.perception import LiveMap, SelfFilterConfig
+
+    cfg = SelfFilterConfig(samples=SurfaceSamplesConfig(epsilon_m=0.02), motion_margin_m=0.01)
+    assert cfg.exclusion_radius_bound_m() == pytest.approx(0.03)
+    assert cfg.exclusion_radius_bound_m(held_cover_radius_m=0.025) == pytest.approx(0.035)
+    assert cfg.blind_band_m() == pytest.approx(0.03 + cfg.camera_range_margin_m)
+    fixed = dataclasses.replace(cfg, epsilon_e_m=0.005)
+    assert fixed.exclusion_radius_bound_m(held_cover_radius_m=0.025) == pytest.approx(0.015)
+    assert dataclasses.replace(cfg, enabled=False).blind_band_m() == 0.0
+    live = LiveMap(self_filter=cfg)  # the real 2 cm cover: its proven radius is within the bound
+    assert 0.019 < live.exclusion_radius_m <= cfg.exclusion_radius_bound_m()
+    live.grasp("box", np.array([[0.0, 0.0, 0.0], [0.02, 0.02, 0.02]]), 0.025)
+    assert live.exclusion_radius_m == pytest.approx(cfg.exclusion_radius_bound_m(held_cover_radius_m=0.025))
+
+
+def test_the_stack_flags_a_blind_band_wider_than_the_field_buffer() -> None:
+    """With the barrier on, perception must not drop returns the barrier lets near the robot."""
+    from vlpsa.stack import load_stack, self_filter_band_violation
+
+    shipped = load_stack("deploy/sim.yaml")  # known violation: 4 cm r_E (+3 cm along rays), 2 cm buffer
+    problem = self_filter_band_violation(shipped)
+    assert problem is not None and "0.0700 m" in problem and "poisson.core.epsilon_m = 0.0200 m" in problem
+    consistent = [
+        "sim.grasp_cover_epsilon_m=0.01",
+        "perception.self_filter.samples.epsilon_m=0.01",
+        "perception.self_filter.camera_range_margin_m=0.0",
+        "poisson.core.epsilon_m=0.03",
+    ]
+    assert self_filter_band_violation(load_stack("deploy/sim.yaml", consistent)) is None
+    held = self_filter_band_violation(
+        load_stack("deploy/sim.yaml", [*consistent, "sim.grasp_cover_epsilon_m=0.02"])
+    )
+    assert held is not None and "0.0400 m" in held  # the held cube's 2 cm cover + 2 cm
+    off = ["filter.core.barriers_enabled=false", "filter.core.barrier.enabled=false"]
+    assert self_filter_band_violation(load_stack("deploy/sim.yaml", off)) is None

@@ -2,16 +2,33 @@
 
 from __future__ import annotations
 
+import math
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
 import numpy as np
 import warp as wp
 
 from services.perception.backends.base import Exclusion, GridBackend, ScanStats, clearing_test
+from services.perception.backends.block_culling import (
+    BLOCK_ALL,
+    FINE,
+    SQUARE_LEVELS,
+    TILE,
+    GridBlocks,
+    TileBounds,
+    frame_blocks,
+    frame_tiles,
+    square_minima,
+    update_clearing,
+)
 from services.perception.config import OccupancyConfig
-from services.perception.kernels.grid import N_STATS, DeviceGrid
+from services.perception.kernels.grid import BLOCK_CELLS, BLOCK_EDGE, N_STATS, DeviceGrid
 from services.perception.kernels.projection import Lidar, Pinhole, Rigid, SeeThrough
 from services.perception.kernels.self_filter import exclude_returns
-from services.perception.kernels.update import mark_hits, update_cells
-from services.perception.projection import inverse_transform, wrapped_columns
+from services.perception.kernels.update import apply_hits, mark_hits, update_blocks, update_cells
+from services.perception.projection import inverse_transform
 from services.perception.sensor_frames import DepthFrame, LidarFrame, LidarLayout
 
 _STAT_NAMES = (
@@ -53,33 +70,84 @@ def _device_grid(config: OccupancyConfig, device: wp.Device) -> DeviceGrid:
     n = int(np.prod(config.shape))
     grid.log_odds = wp.zeros(n, dtype=wp.float32, device=device)
     grid.keep_free = wp.zeros(n, dtype=wp.uint8, device=device)
-    grid.hit = wp.zeros(n, dtype=wp.uint8, device=device)
+    grid.hit = wp.zeros(n, dtype=wp.int32, device=device)
     grid.stats = wp.zeros(N_STATS, dtype=wp.int32, device=device)
     grid.hit_delta, grid.miss_delta = float(config.hit_log_odds), float(config.miss_log_odds)
     grid.lo, grid.hi = float(config.min_log_odds), float(config.max_log_odds)
     return grid
 
 
+def _halfway(modes: np.ndarray) -> int:
+    """Where to cut a block list into two of about equal work (a tested block costs some all-free ones)."""
+    work = np.cumsum(np.where(modes == BLOCK_ALL, 1, 6))
+    return int(np.searchsorted(work, work[-1] / 2)) + 1
+
+
+def _sharing(grid: DeviceGrid) -> DeviceGrid:
+    """A DeviceGrid on the same cells as `grid` with counters of its own."""
+    other = DeviceGrid()
+    for name in ("min_corner", "res", "nx", "ny", "nz", "log_odds", "keep_free", "hit"):
+        setattr(other, name, getattr(grid, name))
+    for name in ("hit_delta", "miss_delta", "lo", "hi"):
+        setattr(other, name, getattr(grid, name))
+    other.stats = wp.zeros_like(grid.stats)
+    return other
+
+
 class WarpBackend(GridBackend):
     """Kernels of services/perception/kernels on `config.device`.
 
-    Per frame: upload the image (and the samples), three launches, one
-    read-back of the counters (the only synchronisation).
+    Per frame: upload the image (and the samples), the exclusion and hit
+    launches, the update, one read-back of the counters (the only
+    synchronisation). The update is culled (`update_blocks` over the blocks
+    backends/block_culling.py lists, then `apply_hits`) unless `culling` is
+    False (`update_cells` over the whole grid); both give the same grid.
+
+    Warp runs a CPU launch on one thread (and lets go of the GIL), so on the
+    CPU a second thread (`cpu_threads` = 2) lists the blocks while the first
+    runs the exclusion and the hits, and the two share the update's blocks
+    (disjoint cells, counters of their own): the grid is the same.
     """
 
-    def __init__(self, config: OccupancyConfig) -> None:
+    def __init__(self, config: OccupancyConfig, *, culling: bool | None = None, cpu_threads: int = 2) -> None:
+        """culling: None culls on the CPU only (on a GPU the whole-grid update is not host-bound)."""
         super().__init__(config)
         wp.config.quiet = True  # no banner, no per-module load lines
         wp.init()
         self.device = wp.get_device(config.device)
+        self.culling = self.device.is_cpu if culling is None else culling
+        # Warp runs a CPU launch's threads one after another: fewer, longer threads cost less there.
+        self._cells_per_thread = BLOCK_CELLS if self.device.is_cpu else 1
         self._grid = _device_grid(config, self.device)
-        test = clearing_test(config)
+        threads = cpu_threads if self.device.is_cpu and self.culling else 1
+        self._pool = ThreadPoolExecutor(max_workers=1) if threads > 1 else None
+        self._side_grid = _sharing(self._grid) if self._pool is not None else None
+        self._clearing_test = clearing_test(config)
+        test = self._clearing_test
         self._test = SeeThrough()
         self._test.margin, self._test.radius, self._test.max_px = test.margin_m, test.radius_m, test.max_px
         self._lidars: dict[tuple[int, int, float, float], Lidar] = {}
+        if FINE != BLOCK_EDGE:
+            raise RuntimeError(f"block_culling.FINE ({FINE}) != kernels.grid.BLOCK_EDGE ({BLOCK_EDGE})")
+        self._blocks = GridBlocks(config)
+        self._scratch: dict[tuple[int, int], tuple[wp.array, wp.array, wp.array]] = {}
 
     def _array(self, values: np.ndarray, dtype: object) -> wp.array:
         return wp.array(np.ascontiguousarray(values), dtype=dtype, device=self.device)
+
+    def _buffers(self, returns: np.ndarray) -> tuple[wp.array, wp.array, wp.array]:
+        """(returns, excluded, cells) device images of this shape, reused from frame to frame."""
+        shape = returns.shape
+        if shape not in self._scratch:
+            self._scratch[shape] = (
+                wp.empty(shape, dtype=wp.float32, device=self.device),
+                wp.empty(shape, dtype=wp.uint8, device=self.device),
+                wp.empty(shape, dtype=wp.int32, device=self.device),
+            )
+        device_returns, excluded, cells = self._scratch[shape]
+        device_returns.assign(np.ascontiguousarray(returns, dtype=np.float32))
+        excluded.zero_()
+        return device_returns, excluded, cells
 
     def _lidar(self, layout: LidarLayout) -> Lidar:
         """The layout as a Lidar struct (its beam directions uploaded once per layout)."""
@@ -90,6 +158,9 @@ class WarpBackend(GridBackend):
             lidar.el0 = float(layout.min_elevation_rad)
             lidar.d_el, lidar.d_az = float(layout.elevation_step_rad), float(layout.azimuth_step_rad)
             lidar.directions = self._array(layout.directions.astype(np.float32), wp.vec3)
+            # Below centre_range a cone holds the beam nearest its axis (kernels.projection.Lidar).
+            step = 0.52 * max(layout.elevation_step_rad, layout.azimuth_step_rad)
+            lidar.centre_range = float(self._test.radius / math.sin(step)) if step < 0.5 * math.pi else 0.0
             self._lidars[key] = lidar
         return self._lidars[key]
 
@@ -102,38 +173,145 @@ class WarpBackend(GridBackend):
         wp.launch(kernel, dim=dim, inputs=list(inputs), device=self.device)
 
     def integrate_depth(self, frame: DepthFrame, exclusion: Exclusion | None) -> ScanStats:
-        return self._integrate(frame, frame.world_T_camera, _pinhole(frame.K), frame.clearing, exclusion)
+        return self._integrate(frame, frame.world_T_camera, _pinhole(frame.K), exclusion)
 
     def integrate_lidar(self, frame: LidarFrame, exclusion: Exclusion | None) -> ScanStats:
-        pad = min(self.config.max_footprint_px, frame.layout.n_azimuth)
-        clearing = wrapped_columns(frame.clearing, pad)
-        return self._integrate(frame, frame.world_T_sensor, self._lidar(frame.layout), clearing, exclusion)
+        return self._integrate(frame, frame.world_T_sensor, self._lidar(frame.layout), exclusion)
+
+    def _host_array(self, values: np.ndarray, dtype: object) -> wp.array:
+        """`values` on the device; without a copy on the CPU (the array must outlive the launches)."""
+        values = np.ascontiguousarray(values)
+        return wp.array(values, dtype=dtype, device=self.device, copy=not self.device.is_cpu)
 
     def _integrate(
         self,
         frame: DepthFrame | LidarFrame,
         world_T_sensor: np.ndarray,
         sensor: Pinhole | Lidar,
-        clearing: np.ndarray,
         exclusion: Exclusion | None,
     ) -> ScanStats:
-        """The exclusion, the hits, then the cell update of one frame; `clearing` is what the update reads."""
-        returns = self._array(frame.returns, wp.float32)
-        excluded = wp.zeros(returns.shape, dtype=wp.uint8, device=self.device)
+        """The exclusion, the hits, then the cell update of one frame."""
+        returns, excluded, cells = self._buffers(frame.returns)
         max_range = float(frame.max_range_m)
         to_sensor = _rigid(*inverse_transform(world_T_sensor))
-        samples = self._samples(exclusion)
-        if samples is not None and exclusion is not None:
-            radius, range_axis = float(exclusion.radius_m), float(exclusion.range_semi_axis_m)
-            args = (to_sensor, returns, max_range, sensor, radius, range_axis, excluded)
-            self._launch(exclude_returns, len(samples), samples, *args)
-        self._grid.stats.zero_()
+        grid, side_grid = self._grid, self._side_grid
+        grid.stats.zero_()
+        if side_grid is not None:
+            side_grid.stats.zero_()
+        tiles = frame_tiles(frame) if isinstance(frame, DepthFrame) else None
+        exclude = self._exclusion_chunks(frame, exclusion, tiles, to_sensor, sensor, returns, excluded)
+        plan = None
+        if self.culling and self._pool is not None:
+            plan = self._pool.submit(self._plan_then_exclude, frame, tiles, exclude)
+        while exclude:
+            self._launch(exclude_returns, *exclude.popleft())
+        planned = plan.result() if plan is not None else None
         to_world = _rigid(world_T_sensor[:3, :3], world_T_sensor[:3, 3])
-        self._launch(mark_hits, returns.shape, returns, excluded, sensor, max_range, to_world, self._grid)
-        update = (self._array(clearing, wp.float32), sensor, to_sensor, self._test, self._grid)
-        self._launch(update_cells, self._grid.log_odds.size, *update)
-        counts = dict(zip(_STAT_NAMES, self._grid.stats.numpy().tolist(), strict=True))
-        return ScanStats(points=returns.size, **counts)
+        rows, columns = returns.shape
+        per_thread = columns if self.device.is_cpu else 1
+        parts = -(-columns // per_thread)
+        hits = (returns, excluded, sensor, max_range, to_world)
+        if side_grid is not None and rows > 1:
+            half = rows // 2
+            side = self._pool.submit(
+                self._launch, mark_hits, (rows - half, parts), *hits, side_grid, cells, half, per_thread
+            )
+            self._launch(mark_hits, (half, parts), *hits, grid, cells, 0, per_thread)
+            side.result()
+        else:
+            self._launch(mark_hits, (rows, parts), *hits, grid, cells, 0, per_thread)
+        if not self.culling:
+            clearing = update_clearing(frame, self._clearing_test)
+            update = (self._array(clearing, wp.float32), sensor, to_sensor, self._test, grid)
+            self._launch(update_cells, grid.log_odds.size, *update)
+            return self._stats(returns.size, grid)
+        origins, modes, squares = planned if planned is not None else self._plan(frame, tiles)
+        if len(origins):
+            table = self._host_array(squares, wp.float32)
+            update = (table, sensor, to_sensor, self._test)
+            if side_grid is not None and len(origins) > 1:
+                cut = _halfway(modes)
+                side = self._pool.submit(self._update, origins[cut:], modes[cut:], *update, side_grid)
+                self._update(origins[:cut], modes[:cut], *update, grid)
+                side.result()
+            else:
+                self._update(origins, modes, *update, grid)
+        self._launch(apply_hits, (rows, parts), cells, per_thread, grid)
+        return self._stats(returns.size, grid, side_grid)
+
+    def _exclusion_chunks(
+        self,
+        frame: DepthFrame | LidarFrame,
+        exclusion: Exclusion | None,
+        tiles: TileBounds | None,
+        to_sensor: Rigid,
+        sensor: Pinhole | Lidar,
+        returns: wp.array,
+        excluded: wp.array,
+    ) -> deque[tuple[Any, ...]]:
+        """The exclusion's launches (dim, inputs), a chunk of samples each: the threads share them."""
+        samples = self._samples(exclusion)
+        if samples is None or exclusion is None:
+            return deque()
+        radius, range_axis = float(exclusion.radius_m), float(exclusion.range_semi_axis_m)
+        if tiles is not None:
+            depth_tiles, tile = self._host_array(np.stack([tiles.low, tiles.high]), wp.float32), TILE
+        else:
+            depth_tiles, tile = wp.zeros((2, 1, 1), dtype=wp.float32, device=self.device), 1
+        args = (
+            to_sensor,
+            returns,
+            float(frame.max_range_m),
+            sensor,
+            radius,
+            range_axis,
+            depth_tiles,
+            tile,
+            excluded,
+        )
+        n = len(samples)
+        step = n if self._pool is None else max(1, -(-n // 12))
+        return deque((min(step, n - a), samples[a : min(a + step, n)], *args) for a in range(0, n, step))
+
+    def _plan_then_exclude(
+        self, frame: DepthFrame | LidarFrame, tiles: TileBounds | None, exclude: deque[tuple[Any, ...]]
+    ) -> tuple[np.ndarray, ...]:
+        """`_plan`, then exclusion chunks from the back of `exclude` until none is left."""
+        planned = self._plan(frame, tiles)
+        while True:
+            try:
+                launch = exclude.pop()
+            except IndexError:
+                return planned
+            self._launch(exclude_returns, *launch)
+
+    def _plan(self, frame: DepthFrame | LidarFrame, tiles: TileBounds | None) -> tuple[np.ndarray, ...]:
+        """(origins, modes, square-minimum table) of the culled update of the frame."""
+        tiles = tiles if tiles is not None else frame_tiles(frame)
+        origins, modes = frame_blocks(self._blocks, frame, self._clearing_test, tiles)
+        squares = square_minima(update_clearing(frame, self._clearing_test), SQUARE_LEVELS)
+        return origins, modes, squares
+
+    def _update(
+        self,
+        origins: np.ndarray,
+        modes: np.ndarray,
+        table: wp.array,
+        sensor: Pinhole | Lidar,
+        to_sensor: Rigid,
+        test: SeeThrough,
+        grid: DeviceGrid,
+    ) -> None:
+        listed = (self._host_array(origins, wp.vec3i), self._host_array(modes, wp.int32))
+        per_thread = self._cells_per_thread
+        update = (*listed, per_thread, table, sensor, to_sensor, test, grid)
+        self._launch(update_blocks, len(origins) * BLOCK_CELLS // per_thread, *update)
+
+    def _stats(self, points: int, *grids: DeviceGrid | None) -> ScanStats:
+        """The frame's counts, summed over the grids' counters (one synchronisation)."""
+        total = sum(g.stats.numpy() for g in grids if g is not None)
+        counts = dict(zip(_STAT_NAMES, np.asarray(total).tolist(), strict=True))
+        return ScanStats(points=points, **counts)
 
     def read(self) -> tuple[np.ndarray, np.ndarray]:
         shape, grid = self.config.shape, self._grid

@@ -15,10 +15,17 @@ Conventions:
 - `DeviceGrid.stats` is a (N_STATS,) int32 array of counters (atomic adds),
   indexed by the STAT_* constants; every return of a frame lands in exactly one
   of the first seven.
-- A frame is integrated by three launches: the exclusion (per sample), the hits
-  (per pixel or beam: `DeviceGrid.hit` flags), then the update (per cell: the hit
-  increment where flagged, else the miss increment where the sensor sees through).
-- `mark_hits` and `update_cells` are generic in the sensor (`Pinhole` or `Lidar`):
-  Warp compiles one overload per sensor, and `sensor_point` / `sees_through` are
+- A frame is integrated by the exclusion (per sample), the hits (per pixel or
+  beam: `DeviceGrid.hit` flags and each return's cell), then the update: either
+  per cell of the whole grid (`update_cells`: the hit increment where flagged,
+  else the miss increment where the sensor sees through), or culled
+  (`update_blocks` over the blocks backends/block_culling.py lists, reading a
+  square-minimum table of the clearing image, then `apply_hits` per return).
+  Both give the same grid and counts.
+- On the CPU a launch runs its threads one after another, so the CPU launches
+  give each thread a row of pixels or a block of cells.
+- `mark_hits`, `update_cells` and `update_blocks` are generic in the sensor
+  (`Pinhole` or `Lidar`): Warp compiles one overload per sensor, and
+  `sensor_point` / `footprint` / `sees_through` / `sees_through_table` are
   overloaded on the sensor's type.
 """

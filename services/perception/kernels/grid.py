@@ -14,6 +14,12 @@ STAT_KEPT = wp.constant(6)
 STAT_HIT_VOXELS = wp.constant(7)
 STAT_CLEARED = wp.constant(8)
 N_STATS = 9
+# The culled update (backends/block_culling.py): blocks of BLOCK_EDGE^3 cells (its FINE blocks),
+# each BLOCK_ALL (every cell passes) or BLOCK_TEST (each cell is tested).
+BLOCK_EDGE = wp.constant(4)
+BLOCK_CELLS = wp.constant(64)
+BLOCK_ALL = wp.constant(1)
+BLOCK_TEST = wp.constant(2)
 
 
 @wp.struct
@@ -22,7 +28,8 @@ class DeviceGrid:
 
     min_corner (m), res (m), nx, ny, nz: the layout.
     log_odds: (V,) float32, read and written. keep_free: (V,) uint8, read.
-    hit: (V,) uint8, the cells the frame's kept returns fall in (set by the hits, reset by the update).
+    hit: (V,) int32, the cells the frame's kept returns fall in (1; set by the hits, reset to 0 by
+        the update that applies them).
     stats: (N_STATS,) int32 counters of the frame, atomic adds.
     hit_delta, miss_delta: the increments. lo, hi: the clamp.
     """
@@ -34,7 +41,7 @@ class DeviceGrid:
     nz: int
     log_odds: wp.array(dtype=wp.float32)
     keep_free: wp.array(dtype=wp.uint8)
-    hit: wp.array(dtype=wp.uint8)
+    hit: wp.array(dtype=wp.int32)
     stats: wp.array(dtype=wp.int32)
     hit_delta: float
     miss_delta: float
@@ -66,12 +73,18 @@ def cell_of(grid: DeviceGrid, p: wp.vec3) -> int:
 
 
 @wp.func
+def centre_of(grid: DeviceGrid, i: int, j: int, k: int) -> wp.vec3:
+    """World centre (m) of cell (i, j, k)."""
+    return grid.min_corner + grid.res * wp.vec3(float(i) + 0.5, float(j) + 0.5, float(k) + 0.5)
+
+
+@wp.func
 def cell_centre(grid: DeviceGrid, index: int) -> wp.vec3:
     """World centre (m) of the cell with flat index `index`."""
     i = index // (grid.ny * grid.nz)
     j = (index // grid.nz) % grid.ny
     k = index % grid.nz
-    return grid.min_corner + grid.res * wp.vec3(float(i) + 0.5, float(j) + 0.5, float(k) + 0.5)
+    return centre_of(grid, i, j, k)
 
 
 @wp.func

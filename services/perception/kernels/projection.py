@@ -37,6 +37,8 @@ class Lidar:
     """A spinning LiDAR's beam grid: elevation el0 + i d_el, azimuth k d_az (rad).
 
     directions: (n_el, n_az) vec3 unit beams in the sensor frame, read.
+    centre_range: below this range (m) a footprint cone's half angle exceeds 0.52 beam steps
+        (both ways), so the cone holds the beam nearest its axis; 0 when unknown.
     """
 
     n_el: int
@@ -45,6 +47,7 @@ class Lidar:
     d_el: float
     d_az: float
     directions: wp.array2d(dtype=wp.vec3)
+    centre_range: float
 
 
 @wp.struct
@@ -137,6 +140,90 @@ def all_beyond(image: wp.array2d(dtype=wp.float32), r0: int, r1: int, c0: int, c
 
 
 @wp.func
+def table_beyond(
+    table: wp.array3d(dtype=wp.float32), r0: int, r1: int, c0: int, c1: int, limit: float
+) -> bool:
+    """Every value of image[r0..r1, c0..c1] (inclusive) is > limit, read from its square-minimum table.
+
+    table[a, r, c] = min of image[r .. r + 2^a - 1, c .. c + 2^a - 1] (level 0: the image). The
+    rectangle is covered by overlapping squares of the largest level whose side fits its shorter side.
+    """
+    shortest = wp.min(r1 - r0, c1 - c0) + 1
+    a = wp.int32(0)
+    while a + 1 < table.shape[0] and (2 << a) <= shortest:
+        a = a + 1
+    side = 1 << a
+    last_r = r1 - side + 1
+    last_c = c1 - side + 1
+    for q in range((r1 - r0 + side) >> a):
+        r = wp.min(r0 + (q << a), last_r)
+        for m in range((c1 - c0 + side) >> a):
+            if table[a, r, wp.min(c0 + (m << a), last_c)] <= limit:
+                return False
+    return True
+
+
+@wp.func
+def footprint(
+    p: wp.vec3, sensor: Pinhole, test: SeeThrough, rows: int, columns: int
+) -> tuple[bool, wp.vec4i, float]:
+    """(judged, (r0, r1, c0, c1), limit): p's footprint in an image of rows x columns, and the depth
+    every pixel of it must exceed; judged is False when p cannot be seen through whatever the image holds.
+
+    p: point in the optical frame (m).
+    """
+    span = wp.vec4i(0)
+    z = p[2]
+    if z <= 1.0e-6:
+        return False, span, 0.0
+    u = sensor.fx * p[0] / z + sensor.cx
+    v = sensor.fy * p[1] / z + sensor.cy
+    if wp.abs(u) > FAR_INDEX or wp.abs(v) > FAR_INDEX:
+        return False, span, 0.0
+    c0 = footprint_lo(u, test.radius * sensor.fx / z)
+    c1 = footprint_hi(u, test.radius * sensor.fx / z)
+    r0 = footprint_lo(v, test.radius * sensor.fy / z)
+    r1 = footprint_hi(v, test.radius * sensor.fy / z)
+    if c0 < 0.0 or r0 < 0.0 or c1 > float(columns - 1) or r1 > float(rows - 1):
+        return False, span, 0.0
+    if c1 - c0 >= float(test.max_px) or r1 - r0 >= float(test.max_px):
+        return False, span, 0.0
+    return True, wp.vec4i(int(r0), int(r1), int(c0), int(c1)), z + test.margin
+
+
+@wp.func
+def footprint(  # noqa: F811 (an overload)
+    p: wp.vec3, sensor: Lidar, test: SeeThrough, rows: int, columns: int
+) -> tuple[bool, wp.vec4i, float]:
+    """(judged, (i0, i1, k0, k1), limit): p's footprint cone in the wrapped range image, and the
+    range every beam of it must exceed; k0 is wrapped into [0, n_az), k1 = k0 + span.
+
+    p: point in the sensor frame (m). rows, columns: unused (the layout's).
+    """
+    rng = wp.length(p)
+    if rng <= test.radius:
+        return False, wp.vec4i(0), 0.0
+    return cone_footprint(rng, elevation(p, rng), azimuth(p), sensor, test)
+
+
+@wp.func
+def cone_footprint(
+    rng: float, el: float, az: float, sensor: Lidar, test: SeeThrough
+) -> tuple[bool, wp.vec4i, float]:
+    """`footprint` of the point at range rng > radius, elevation el and azimuth az (rad)."""
+    span = wp.vec4i(0)
+    half = wp.asin(test.radius / rng)
+    i0, i1 = elevation_span(el, half, sensor)
+    if i0 > i1 or i1 - i0 >= float(test.max_px):
+        return False, span, 0.0
+    k0, k1 = azimuth_span(el, az, half, sensor)
+    if k0 > k1 or k1 - k0 >= float(wp.min(test.max_px, sensor.n_az)):
+        return False, span, 0.0
+    start = wrap_index(int(k0), sensor.n_az)
+    return True, wp.vec4i(int(i0), int(i1), start, start + int(k1 - k0)), rng + test.margin
+
+
+@wp.func
 def sees_through(
     p: wp.vec3, clearing: wp.array2d(dtype=wp.float32), sensor: Pinhole, test: SeeThrough
 ) -> bool:
@@ -144,22 +231,10 @@ def sees_through(
 
     p: point in the optical frame (m). clearing: (H, W) float32 clearing depth (0 where invalid), read.
     """
-    z = p[2]
-    if z <= 1.0e-6:
+    judged, span, limit = footprint(p, sensor, test, clearing.shape[0], clearing.shape[1])
+    if not judged:
         return False
-    u = sensor.fx * p[0] / z + sensor.cx
-    v = sensor.fy * p[1] / z + sensor.cy
-    if wp.abs(u) > FAR_INDEX or wp.abs(v) > FAR_INDEX:
-        return False
-    c0 = footprint_lo(u, test.radius * sensor.fx / z)
-    c1 = footprint_hi(u, test.radius * sensor.fx / z)
-    r0 = footprint_lo(v, test.radius * sensor.fy / z)
-    r1 = footprint_hi(v, test.radius * sensor.fy / z)
-    if c0 < 0.0 or r0 < 0.0 or c1 > float(clearing.shape[1] - 1) or r1 > float(clearing.shape[0] - 1):
-        return False
-    if c1 - c0 >= float(test.max_px) or r1 - r0 >= float(test.max_px):
-        return False
-    return all_beyond(clearing, int(r0), int(r1), int(c0), int(c1), z + test.margin)
+    return all_beyond(clearing, span[0], span[1], span[2], span[3], limit)
 
 
 @wp.func
@@ -171,16 +246,55 @@ def sees_through(  # noqa: F811 (an overload)
     p: point in the sensor frame (m). clearing: (n_el, n_az + pad) float32 clearing ranges
     (0 where invalid), read; columns n_az.. repeat the first pad = min(max_px, n_az) azimuths.
     """
+    judged, span, limit = footprint(p, sensor, test, clearing.shape[0], clearing.shape[1])
+    if not judged:
+        return False
+    return all_beyond(clearing, span[0], span[1], span[2], span[3], limit)
+
+
+@wp.func
+def sees_through_table(
+    p: wp.vec3, table: wp.array3d(dtype=wp.float32), sensor: Pinhole, test: SeeThrough
+) -> bool:
+    """`sees_through` against the square-minimum table of the clearing image (`table_beyond`).
+
+    The pixel nearest p's projection lies in p's footprint, so it is read first: when it does
+    not report a surface beyond the margin, p is not seen through.
+    """
+    z = p[2]
+    if z > 1.0e-6:
+        r = wp.floor(sensor.fy * p[1] / z + sensor.cy + 0.5)
+        c = wp.floor(sensor.fx * p[0] / z + sensor.cx + 0.5)
+        inside = r >= 0.0 and c >= 0.0 and r <= float(table.shape[1] - 1) and c <= float(table.shape[2] - 1)
+        if inside and table[0, int(r), int(c)] <= z + test.margin:
+            return False
+    judged, span, limit = footprint(p, sensor, test, table.shape[1], table.shape[2])
+    if not judged:
+        return False
+    return table_beyond(table, span[0], span[1], span[2], span[3], limit)
+
+
+@wp.func
+def sees_through_table(  # noqa: F811 (an overload)
+    p: wp.vec3, table: wp.array3d(dtype=wp.float32), sensor: Lidar, test: SeeThrough
+) -> bool:
+    """`sees_through` against the square-minimum table of the wrapped range image (`table_beyond`).
+
+    Below `sensor.centre_range` p's cone is wider than a beam step, so it holds the beam nearest
+    p's direction (when that beam exists): that beam is read first.
+    """
     rng = wp.length(p)
     if rng <= test.radius:
         return False
     el = elevation(p, rng)
-    half = wp.asin(test.radius / rng)
-    i0, i1 = elevation_span(el, half, sensor)
-    if i0 > i1 or i1 - i0 >= float(test.max_px):
+    az = azimuth(p)
+    if rng < sensor.centre_range:
+        i = wp.floor((el - sensor.el0) / sensor.d_el + 0.5)
+        if i >= 0.0 and i <= float(sensor.n_el - 1):
+            k = wrap_index(int(wp.floor(az / sensor.d_az + 0.5)), sensor.n_az)
+            if table[0, int(i), k] <= rng + test.margin:
+                return False
+    judged, span, limit = cone_footprint(rng, el, az, sensor, test)
+    if not judged:
         return False
-    k0, k1 = azimuth_span(el, azimuth(p), half, sensor)
-    if k0 > k1 or k1 - k0 >= float(wp.min(test.max_px, sensor.n_az)):
-        return False
-    start = wrap_index(int(k0), sensor.n_az)
-    return all_beyond(clearing, int(i0), int(i1), start, start + int(k1 - k0), rng + test.margin)
+    return table_beyond(table, span[0], span[1], span[2], span[3], limit)

@@ -49,12 +49,16 @@ def exclude_sample(
     sensor: Pinhole,
     radius: float,
     range_axis: float,
+    tiles: wp.array3d(dtype=wp.float32),
+    tile: int,
     excluded: wp.array2d(dtype=wp.uint8),
 ):
     """Mark the valid returns inside the ellipsoid about s (semi-axes: radius across, range_axis along).
 
     s: sample in the optical frame (m). returns: (H, W) float32 raw depth, read.
-    excluded: (H, W) uint8, written (1).
+    tiles: (2, ceil(H / tile), ceil(W / tile)) the least and the greatest valid depth (0 counts)
+    of each tile x tile block of pixels, read: blocks no valid depth of which can lie in the
+    ellipsoid's depth range are passed over. excluded: (H, W) uint8, written (1).
     """
     if s[2] <= 1.0e-6:
         return
@@ -72,17 +76,29 @@ def exclude_sample(
     c1 = int(wp.clamp(wp.ceil(us[1]), -1.0, float(w - 1)))
     r0 = int(wp.clamp(wp.floor(vs[0]), 0.0, float(h)))
     r1 = int(wp.clamp(wp.ceil(vs[1]), -1.0, float(h - 1)))
+    if r0 > r1 or c0 > c1:
+        return
     inv_across = 1.0 / (radius * radius)
     inv_along = 1.0 / (range_axis * range_axis)
-    for r in range(r0, r1 + 1):
-        for c in range(c0, c1 + 1):
-            d = returns[r, c]
-            if return_kind(d, max_range) < 0:
-                D = sensor_point(sensor, r, c, d) - s
-                along = wp.dot(D, axis)
-                across2 = wp.max(wp.dot(D, D) - along * along, 0.0)
-                if across2 * inv_across + along * along * inv_along <= 1.0:
-                    excluded[r, c] = wp.uint8(1)
+    # A return inside the ellipsoid lies within hz of s in depth; the slack covers float32 rounding.
+    depth_reach = hz * 1.001 + 1.0e-5
+    nearest = s[2] - depth_reach - 1.0e-4
+    farthest = s[2] + depth_reach + 1.0e-4
+    for tr in range(r0 // tile, r1 // tile + 1):
+        for tc in range(c0 // tile, c1 // tile + 1):
+            if tiles[0, tr, tc] > farthest or tiles[1, tr, tc] < nearest:
+                continue
+            for r in range(wp.max(r0, tr * tile), wp.min(r1, tr * tile + tile - 1) + 1):
+                for c in range(wp.max(c0, tc * tile), wp.min(c1, tc * tile + tile - 1) + 1):
+                    d = returns[r, c]
+                    if excluded[r, c] != wp.uint8(0) or wp.abs(d - s[2]) > depth_reach:
+                        continue  # already excluded (by an earlier sample), or out of depth
+                    if return_kind(d, max_range) < 0:
+                        D = sensor_point(sensor, r, c, d) - s
+                        along = wp.dot(D, axis)
+                        across2 = wp.max(wp.dot(D, D) - along * along, 0.0)
+                        if across2 * inv_across + along * along * inv_along <= 1.0:
+                            excluded[r, c] = wp.uint8(1)
 
 
 @wp.func
@@ -93,12 +109,14 @@ def exclude_sample(  # noqa: F811 (an overload)
     sensor: Lidar,
     radius: float,
     range_axis: float,
+    tiles: wp.array3d(dtype=wp.float32),
+    tile: int,
     excluded: wp.array2d(dtype=wp.uint8),
 ):
     """Mark the valid returns in the occlusion shadow of s (all of them when s is within radius).
 
     s: sample in the sensor frame (m). returns: (n_el, n_az) float32 raw ranges, read.
-    range_axis: unused (a camera's). excluded: (n_el, n_az) uint8, written (1).
+    range_axis, tiles, tile: unused (a camera's). excluded: (n_el, n_az) uint8, written (1).
     """
     dist = wp.length(s)
     i0 = 0.0
@@ -134,16 +152,19 @@ def exclude_returns(
     sensor: Any,
     radius: float,
     range_axis: float,
+    tiles: wp.array3d(dtype=wp.float32),
+    tile: int,
     excluded: wp.array2d(dtype=wp.uint8),
 ):
     """Mark the valid returns each sample explains (`exclude_sample` of the sensor).
 
     Launch dim = N samples. samples: (N,) vec3 world, read. to_sensor: world -> sensor frame.
     returns: raw depth or ranges, read. sensor: Pinhole or Lidar. radius: r_E (m).
-    range_axis: a camera ellipsoid's semi-axis along the ray (m). excluded: uint8 like returns, written (1).
+    range_axis: a camera ellipsoid's semi-axis along the ray (m). tiles, tile: a camera's depth
+    range per tile (`exclude_sample`). excluded: uint8 like returns, written (1).
     """
     s = apply_rigid(to_sensor, samples[wp.tid()])
-    exclude_sample(s, returns, max_range, sensor, radius, range_axis, excluded)
+    exclude_sample(s, returns, max_range, sensor, radius, range_axis, tiles, tile, excluded)
 
 
 for _sensor in (Pinhole, Lidar):

@@ -1,7 +1,15 @@
 """Warp kernels of a frame's hits and cell update (backends/numpy_backend.py), generic in the sensor.
 
 Each kernel has one overload per sensor struct: `Pinhole` (a depth image) and
-`Lidar` (a range image).
+`Lidar` (a range image). Two ways to run the update after `mark_hits`:
+
+- whole grid: `update_cells` over every cell (hit increment on flagged cells,
+  else the see-through test);
+- culled: `update_blocks` over the blocks backends/block_culling.py lists
+  (miss increment on unflagged cells that pass, or all of a BLOCK_ALL block's),
+  then `apply_hits` per return (the hit increment, once per flagged cell).
+
+Both give the same grid and counts.
 """
 
 from __future__ import annotations
@@ -11,6 +19,9 @@ from typing import Any
 import warp as wp
 
 from services.perception.kernels.grid import (
+    BLOCK_ALL,
+    BLOCK_CELLS,
+    BLOCK_EDGE,
     STAT_CLEARED,
     STAT_HIT_VOXELS,
     STAT_KEPT,
@@ -21,6 +32,7 @@ from services.perception.kernels.grid import (
     add_clamped,
     cell_centre,
     cell_of,
+    centre_of,
     count,
     return_kind,
 )
@@ -31,25 +43,25 @@ from services.perception.kernels.projection import (
     SeeThrough,
     apply_rigid,
     sees_through,
+    sees_through_table,
     sensor_point,
 )
 
 
-@wp.kernel
-def mark_hits(
+@wp.func
+def mark_return(
+    r: int,
+    c: int,
     returns: wp.array2d(dtype=wp.float32),
     excluded: wp.array2d(dtype=wp.uint8),
     sensor: Any,
     max_range: float,
     to_world: Rigid,
     grid: DeviceGrid,
+    cells: wp.array2d(dtype=wp.int32),
 ):
-    """Count each return in `grid.stats` and flag the cell of each kept one in `grid.hit` (1).
-
-    Launch dim = (rows, columns) of the image. returns: raw depth or ranges, read.
-    excluded: uint8 self-filter mask, read. sensor: Pinhole or Lidar. to_world: sensor frame -> world.
-    """
-    r, c = wp.tid()
+    """Count return (r, c) in `grid.stats`; when kept, flag its cell in `grid.hit` and note it in `cells`."""
+    cells[r, c] = -1
     d = returns[r, c]
     kind = return_kind(d, max_range)
     if kind >= 0:
@@ -66,7 +78,34 @@ def mark_hits(
         count(grid, STAT_TARGET)
         return
     count(grid, STAT_KEPT)
-    grid.hit[cell] = wp.uint8(1)
+    grid.hit[cell] = 1
+    cells[r, c] = cell
+
+
+@wp.kernel
+def mark_hits(
+    returns: wp.array2d(dtype=wp.float32),
+    excluded: wp.array2d(dtype=wp.uint8),
+    sensor: Any,
+    max_range: float,
+    to_world: Rigid,
+    grid: DeviceGrid,
+    cells: wp.array2d(dtype=wp.int32),
+    first_row: int,
+    columns_per_thread: int,
+):
+    """Count each return in `grid.stats` and flag the cell of each kept one in `grid.hit` (1).
+
+    Launch dim = (rows from first_row, ceil(columns / columns_per_thread)). returns: raw depth or
+    ranges, read. excluded: uint8 self-filter mask, read. sensor: Pinhole or Lidar.
+    to_world: sensor frame -> world. cells: like returns, written: the flat cell of each kept
+    return, -1 for the others.
+    """
+    row, part = wp.tid()
+    r = first_row + row
+    first = part * columns_per_thread
+    for c in range(first, wp.min(first + columns_per_thread, returns.shape[1])):
+        mark_return(r, c, returns, excluded, sensor, max_range, to_world, grid, cells)
 
 
 @wp.kernel
@@ -83,9 +122,9 @@ def update_cells(
     sensor: Pinhole or Lidar. to_sensor: world -> sensor frame.
     """
     index = wp.tid()
-    if grid.hit[index] != wp.uint8(0):
+    if grid.hit[index] != 0:
         add_clamped(grid, index, grid.hit_delta)
-        grid.hit[index] = wp.uint8(0)
+        grid.hit[index] = 0
         count(grid, STAT_HIT_VOXELS)
         return
     if sees_through(apply_rigid(to_sensor, cell_centre(grid, index)), clearing, sensor, test):
@@ -93,6 +132,63 @@ def update_cells(
         count(grid, STAT_CLEARED)
 
 
+@wp.kernel
+def update_blocks(
+    origins: wp.array(dtype=wp.vec3i),
+    modes: wp.array(dtype=wp.int32),
+    cells_per_thread: int,
+    table: wp.array3d(dtype=wp.float32),
+    sensor: Any,
+    to_sensor: Rigid,
+    test: SeeThrough,
+    grid: DeviceGrid,
+):
+    """Miss increment on the unflagged cells of the listed blocks that the sensor sees through.
+
+    Launch dim = M * BLOCK_CELLS / cells_per_thread (a divisor of BLOCK_CELLS). origins: (M,)
+    first cell (i, j, k) of each block of BLOCK_EDGE^3 cells, read. modes: (M,) BLOCK_ALL
+    (every cell passes: no test) or BLOCK_TEST, read. table: the square-minimum table of the
+    clearing image that `sees_through` reads for this sensor (`table_beyond`), read. Flagged
+    (hit) cells are left to `apply_hits`.
+    """
+    first = wp.tid() * cells_per_thread
+    n = first // BLOCK_CELLS
+    origin = origins[n]
+    every = modes[n] == BLOCK_ALL
+    for q in range(cells_per_thread):
+        local = first - n * BLOCK_CELLS + q
+        i = origin[0] + local // (BLOCK_EDGE * BLOCK_EDGE)
+        j = origin[1] + (local // BLOCK_EDGE) % BLOCK_EDGE
+        k = origin[2] + local % BLOCK_EDGE
+        if i < grid.nx and j < grid.ny and k < grid.nz:
+            index = (i * grid.ny + j) * grid.nz + k
+            if grid.hit[index] == 0:
+                free = every
+                if not free:
+                    p = apply_rigid(to_sensor, centre_of(grid, i, j, k))
+                    free = sees_through_table(p, table, sensor, test)
+                if free:
+                    add_clamped(grid, index, grid.miss_delta)
+                    count(grid, STAT_CLEARED)
+
+
+@wp.kernel
+def apply_hits(cells: wp.array2d(dtype=wp.int32), columns_per_thread: int, grid: DeviceGrid):
+    """Hit increment, once per flagged cell, and unflag it.
+
+    Launch dim = (rows, ceil(columns / columns_per_thread)) of the image. cells: `mark_hits`'
+    flat cell per return (-1: none), read.
+    """
+    r, part = wp.tid()
+    first = part * columns_per_thread
+    for c in range(first, wp.min(first + columns_per_thread, cells.shape[1])):
+        cell = cells[r, c]
+        if cell >= 0 and wp.atomic_exch(grid.hit, cell, 0) != 0:
+            add_clamped(grid, cell, grid.hit_delta)
+            count(grid, STAT_HIT_VOXELS)
+
+
 for _sensor in (Pinhole, Lidar):
     wp.overload(mark_hits, {"sensor": _sensor})
     wp.overload(update_cells, {"sensor": _sensor})
+    wp.overload(update_blocks, {"sensor": _sensor})
