@@ -1,0 +1,140 @@
+"""The perception update of `vlpsa bench perception` without the sim there: frames saved, then replayed.
+
+`vlpsa bench perception` renders its frames with MuJoCo and computes the
+robot's samples with pinocchio. A GPU box may have neither, so this script
+splits the work:
+
+    python benchmarks/perception_device.py save .cache/perception_scene.pkl   # here: frames + exclusions
+    python benchmarks/perception_device.py run .cache/perception_scene.pkl --device cuda   # there
+
+`save` builds the bench's scene (two 640x480 depth images + a 128x1024 LiDAR
+sweep, the arm in view) and, for each frame, the exclusion `LiveMap` would
+pass (the 1385 robot samples at the arm's pose, r_E, the camera range
+margin) and the task's kept-free cells. `run` times what `LiveMap` then
+does, `OccupancyMap.integrate_depth / integrate_lidar` with those
+exclusions, on the chosen device: median and p90 per sensor and per update.
+The samples' transform (numpy, about 0.1 ms for 1385 points) is not in it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import pickle
+import sys
+import time
+import types
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _save(path: Path, width: int, height: int, beams: int, azimuths: int) -> None:
+    from services.perception.backends.base import Exclusion
+    from services.perception.config import OccupancyConfig, TargetClearingConfig
+    from services.perception.live_map import LiveMap
+    from vlpsa.bench_perception import GRID_EXTENT_M, REACH, bench_scene
+
+    scene = bench_scene(width, height, beams, azimuths)
+    try:
+        config = OccupancyConfig(resolution_m=GRID_EXTENT_M / 150, size_m=(GRID_EXTENT_M,) * 3)
+        live = LiveMap(config, targets=TargetClearingConfig())
+        live.set_task(scene.sim.task)
+        live.set_gripper_width(scene.sim.gripper_width_m)
+        r_e = live.exclusion_radius_m
+        exclusion = Exclusion(
+            samples_world=live.samples.points_world(REACH),
+            radius_m=r_e,
+            range_semi_axis_m=r_e + live.self_filter.camera_range_margin_m,
+        )
+        state = {
+            "config": config,
+            "depth": scene.depth,
+            "lidar": scene.lidar,
+            "exclusion": exclusion,
+            "keep_free": live.map.keep_free.copy(),
+        }
+    finally:
+        scene.sim.close()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(pickle.dumps(state))
+    print(
+        f"wrote {path}: {len(state['depth'])} depth frames, 1 sweep, "
+        f"{exclusion.samples_world.shape[0]} samples"
+    )
+
+
+def _import_without_pinocchio() -> None:
+    """services.perception imports the filter's sample set (pinocchio) at load; the replay never calls it."""
+    try:
+        importlib.import_module("pinocchio")
+    except ImportError:
+        sys.modules["pinocchio"] = types.ModuleType("pinocchio")  # only its name is needed to import
+
+
+def _run(path: Path, device: str, updates: int, warmup: int) -> None:
+    _import_without_pinocchio()
+    import warp as wp
+
+    from services.perception.occupancy import OccupancyMap
+
+    wp.config.quiet = True
+    state: dict[str, Any] = pickle.loads(path.read_bytes())
+    config = dataclasses.replace(state["config"], backend="warp", device=device)
+    grid = OccupancyMap(config)
+    grid.set_keep_free(state["keep_free"])
+    frames = [*state["depth"], state["lidar"]]
+    names = [f.sensor for f in frames]
+    per: dict[str, list[float]] = {n: [] for n in names}
+    totals = []
+    for k in range(warmup + updates):
+        start = time.perf_counter()
+        for n, frame in enumerate(frames):
+            frame = dataclasses.replace(frame, stamp_s=0.05 * k)
+            begin = time.perf_counter()
+            if n < len(frames) - 1:
+                grid.integrate_depth(frame, state["exclusion"])
+            else:
+                grid.integrate_lidar(frame, state["exclusion"])
+            wp.synchronize()
+            if k >= warmup:
+                per[frame.sensor].append(1e3 * (time.perf_counter() - begin))
+        if k >= warmup:
+            totals.append(1e3 * (time.perf_counter() - start))
+    print(
+        f"perception update on {wp.get_device(device)}: grid {grid.shape}, {updates} updates after {warmup}"
+    )
+    for name in [*names, "total"]:
+        t = np.asarray(totals if name == "total" else per[name])
+        med = float(np.median(t))
+        print(f"  {name:<12} median {med:8.2f} ms  p90 {np.percentile(t, 90):8.2f} ms  ({1e3 / med:7.1f} Hz)")
+    occupied = int((grid.log_odds > 0).sum()) if hasattr(grid, "log_odds") else -1
+    print(f"  occupied cells with log-odds > 0: {occupied}")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    save = sub.add_parser("save")
+    save.add_argument("path", type=Path)
+    save.add_argument("--width", type=int, default=640)
+    save.add_argument("--height", type=int, default=480)
+    save.add_argument("--beams", type=int, default=128)
+    save.add_argument("--azimuths", type=int, default=1024)
+    run = sub.add_parser("run")
+    run.add_argument("path", type=Path)
+    run.add_argument("--device", default="cuda")
+    run.add_argument("--updates", type=int, default=20)
+    run.add_argument("--warmup", type=int, default=3)
+    args = parser.parse_args()
+    if args.cmd == "save":
+        _save(args.path, args.width, args.height, args.beams, args.azimuths)
+    else:
+        _run(args.path, args.device, args.updates, args.warmup)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
