@@ -180,7 +180,8 @@ def _print_report(report: dict[str, Any]) -> None:
         "FieldBarrier.update and its row build (kin = joint poses + spatial Jacobian; kernel = the warp "
         "launches: sample points, both levels, every row), 'solve' = "
         "backend time, 'rest' = the other SafetyFilter work (CLF, limits, stacking, checks); 'rows' = "
-        "barrier rows in the final pruned solve; 'unsolved' = QPs this variant did not solve (brake)"
+        "barrier rows in the final pruned solve; 'unsolved' = QPs this variant did not solve (brake). "
+        "The field is stamped every tick, so the rows carry no stale margin (bench_filter_scene.make_case)"
     )
 
 

@@ -225,6 +225,11 @@ def make_case(
 
     `interpolant` picks `BarrierConfig.interpolant` (its default when None); the
     case's barrier config (`case.barrier.config`) is the one to run the filter with.
+    The closed loop stamps the field at every tick (it never ages), so the config
+    has no stale margin: with one, the rows assume the margin grows at its rate r
+    and hold every sample r / alpha further out (1.25e-2 at the default rate),
+    beyond these near-clutter starts (min h 5e-4 .. 6e-3), and most of them
+    brake from rest. The per-tick work is the same either way.
     """
     from services.filter.config import BarrierConfig, SurfaceSamplesConfig
     from services.filter.field_barrier import FieldBarrier
@@ -236,7 +241,7 @@ def make_case(
     )
     samples = SurfaceSampleSet.from_config(samples_config, kinematics)
     options = {} if interpolant is None else {"interpolant": interpolant}
-    barrier_config = BarrierConfig(enabled=True, samples=samples_config, **options)
+    barrier_config = BarrierConfig(enabled=True, samples=samples_config, stale_margin_per_s=0.0, **options)
     barrier = FieldBarrier(barrier_config, samples=samples)
     barrier.set_field(scene.levels)
     query = DualQuery(*scene.levels)

@@ -82,13 +82,22 @@ def sample_h(
 
 @wp.struct
 class RowParams:
-    """The scalars of the rows (`discrete_barrier_rows` documents each)."""
+    """The scalars of the rows that change with the config only (`discrete_barrier_rows` documents each).
+
+    The margins, which change as the field ages, are read from a small array
+    instead (`MARGIN_*`), so a new field age rewrites two floats, not the launch.
+    """
 
     alpha: wp.float64  # 1/s
     inv_dt: wp.float64  # 1/s
-    margin: wp.float64  # stale + clearance margin, field units
     retreat: wp.float64  # rad/s
     brake_share: wp.float64
+    stale_rate: wp.float64  # d(stale margin)/dt: the stale margin's growth, field units / s
+
+
+# the entries of the kernels' `margins` array (float64, field units)
+MARGIN_STALE = wp.constant(0)  # stale margin, subtracted from the composed h (sample_points)
+MARGIN_ROWS = wp.constant(1)  # stale + clearance margin of the rows (barrier_rows)
 
 
 @wp.func
@@ -98,6 +107,7 @@ def row_rhs(
     along: wp.float64,
     s_norm: wp.float64,
     capacity: wp.float64,
+    margin: wp.float64,
     params: RowParams,
 ) -> wp.float64:
     """The right-hand side of one row (the numpy twin: `discrete_barrier_rows`).
@@ -108,7 +118,9 @@ def row_rhs(
         along: s . qd_prev (field units / s).
         s_norm: |s| (field units / rad).
         capacity: sum_k |s_k| qdd_max_k (field units / s^2).
-        params: the rows' scalars.
+        margin: stale + clearance margin m (field units).
+        params: the rows' scalars. The stale margin grows at params.stale_rate as
+            the field ages, so the row for h - m >= 0 has -stale_rate in its drift.
     """
     zero = wp.float64(0.0)
     share = params.brake_share * capacity
@@ -116,7 +128,7 @@ def row_rhs(
     if share > zero:
         approach = wp.max(-along, zero)
         brake = approach * approach / (wp.float64(2.0) * share)
-    full = params.alpha * (hg - params.margin - brake) + drift
+    full = params.alpha * (hg - margin - brake) + drift - params.stale_rate
     plain = params.alpha * hg + drift
     rhs = wp.max(full, wp.min(plain, -params.retreat * s_norm))
     rhs = wp.max(rhs, -along - share / params.inv_dt)
@@ -137,6 +149,7 @@ def write_row(
     qdd_max: wp.array(dtype=wp.float64),
     hg: wp.float64,
     h_here: wp.float64,
+    margin: wp.float64,
     params: RowParams,
     out_G: wp.array2d(dtype=wp.float64),
     out_rhs: wp.array(dtype=wp.float64),
@@ -152,6 +165,7 @@ def write_row(
         qd_prev: (7,) float64, read: the previous command (rad/s).
         qdd_max: (7,) float64, read: the joint acceleration limits (rad/s^2).
         hg: h + Delta_l at y; h_here: h_l(y) (field units).
+        margin: stale + clearance margin (field units).
         params: the rows' scalars.
         out_G: (L M, 8) float64, row `row` written; out_rhs: (L M,) float64, element `row` written:
             NaN when the row has a non-finite entry (so a finite rhs vector means finite rows).
@@ -175,7 +189,7 @@ def write_row(
         for k in range(7):
             out_G[row, k] = wp.float64(0.0)
     drift = (wp.float64(node[H]) - h_here) * params.inv_dt + wp.float64(node[DH_DT]) - along
-    rhs = row_rhs(hg, drift, along, s_norm, capacity, params)
+    rhs = row_rhs(hg, drift, along, s_norm, capacity, margin, params)
     # a non-finite G entry or field value where the command leads: a NaN rhs marks the row (the host
     # checks the rhs alone); wp.max could otherwise hide a NaN drift behind a finite bound
     if not (wp.isfinite(norm2) and wp.isfinite(node[H]) and wp.isfinite(node[DH_DT]) and wp.isfinite(rhs)):
@@ -195,7 +209,7 @@ def sample_points(
     local: wp.array(dtype=wp.vec3d),
     joint: wp.array(dtype=wp.int32),
     poses: wp.array(dtype=wp.mat44d),
-    stale_margin: wp.float64,
+    margins: wp.array(dtype=wp.float64),
     out_points: wp.array(dtype=wp.vec3d),
     out_level_h: wp.array2d(dtype=wp.float64),
     out_h: wp.array(dtype=wp.float64),
@@ -209,7 +223,7 @@ def sample_points(
         local: (N,) vec3d, read: the point in the frame of its carrying joint (m).
         joint: (N,) int32, read: that joint, 0 (the base) .. 7.
         poses: (8,) mat44d, read: world pose of each joint frame (index 0: the base).
-        stale_margin: subtracted from the composed h (field units).
+        margins: (2,) float64, read: margins[MARGIN_STALE] is subtracted from the composed h.
         out_points: (N,) vec3d world points (m), written.
         out_level_h: (L, N) float64 h_l at the points, written.
         out_h: (N,) float64 max_l h_l - stale_margin, written.
@@ -230,7 +244,7 @@ def sample_points(
         b = wp.float64(sample_h(table_f, origin_f, spacing_f, interpolant, p))
         out_level_h[1, t] = b
         composed = wp.max(a, b)
-    out_h[t] = composed - stale_margin
+    out_h[t] = composed - margins[MARGIN_STALE]
 
 
 @wp.kernel
@@ -252,6 +266,7 @@ def barrier_rows(
     qdd_max: wp.array(dtype=wp.float64),
     dt: wp.float64,
     params: RowParams,
+    margins: wp.array(dtype=wp.float64),
     out_G: wp.array2d(dtype=wp.float64),
     out_rhs: wp.array(dtype=wp.float64),
 ):
@@ -268,6 +283,7 @@ def barrier_rows(
         qdd_max: (7,) float64, read: the joint acceleration limits (rad/s^2).
         dt: control period (s), > 0.
         params: the rows' scalars.
+        margins: (2,) float64, read: margins[MARGIN_ROWS], the rows' stale + clearance margin.
         out_G: (L M, 8) float64, written; out_rhs: (L M,) float64, written.
     """
     r = wp.tid()
@@ -285,12 +301,12 @@ def barrier_rows(
     two = level_h.shape[0] == 2
     if two:
         composed = wp.max(h_c, level_h[1, n])
+    margin = margins[MARGIN_ROWS]
     ahead = packed_sample(table_c, origin_c, spacing_c, interpolant, predicted)
-    write_row(
-        r, ahead, p, j, v0, w, qd_prev, qdd_max, composed + (composed - h_c), h_c, params, out_G, out_rhs
-    )
+    hg = composed + (composed - h_c)
+    write_row(r, ahead, p, j, v0, w, qd_prev, qdd_max, hg, h_c, margin, params, out_G, out_rhs)
     if two:
         h_f = level_h[1, n]
         ahead = packed_sample(table_f, origin_f, spacing_f, interpolant, predicted)
         hg = composed + (composed - h_f)
-        write_row(m + r, ahead, p, j, v0, w, qd_prev, qdd_max, hg, h_f, params, out_G, out_rhs)
+        write_row(m + r, ahead, p, j, v0, w, qd_prev, qdd_max, hg, h_f, margin, params, out_G, out_rhs)

@@ -6,12 +6,15 @@ kernels' arguments fixed. `sample` (per q) writes the joint poses and replays
 and the command and replays `barrier_rows`. On the CPU the inputs and
 outputs are numpy views of the warp arrays, and `bind_rows` points the rows'
 outputs at caller memory (the filter's stacked QP), so they are written where
-they are solved.
+they are solved. The margins, which change with the field's age every tick,
+are two floats of an array the kernels read, so the launches stay as
+recorded; on the CPU each launch replays through `HostLaunch`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import ctypes
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +37,7 @@ class RowScalars:
         retreat_rad_s: most joint speed the margins may ask for along a row (rad/s).
         braking_share: share of the acceleration limit a row counts on.
         qdd_max: the 7 joint acceleration limits (rad/s^2).
+        stale_rate_per_s: how fast the stale part of `margin` grows (field units / s).
     """
 
     alpha_per_s: float
@@ -42,14 +46,20 @@ class RowScalars:
     retreat_rad_s: float
     braking_share: float
     qdd_max: tuple[float, ...]
+    stale_rate_per_s: float = 0.0
+
+    @property
+    def launch_key(self) -> tuple[float, ...]:
+        """The launch's dt and `RowParams` scalars (not the margin: the kernel reads it from an array)."""
+        return (self.alpha_per_s, self.dt_s, self.retreat_rad_s, self.braking_share, self.stale_rate_per_s)
 
     def kernel_params(self) -> barrier_kernels.RowParams:
         params = barrier_kernels.RowParams()
         params.alpha = self.alpha_per_s
         params.inv_dt = 1.0 / self.dt_s
-        params.margin = self.margin
         params.retreat = self.retreat_rad_s
         params.brake_share = self.braking_share
+        params.stale_rate = self.stale_rate_per_s
         return params
 
 
@@ -107,12 +117,14 @@ class BarrierRowKernel:
         self._w = wp.zeros(N_POSES - 1, dtype=wp.vec3d, device=device)
         self._qd_prev = wp.zeros(N_POSES - 1, dtype=wp.float64, device=device)
         self._qdd_max = wp.zeros(N_POSES - 1, dtype=wp.float64, device=device)
+        # [stale margin, rows' margin] (barrier_kernels.MARGIN_*); the host copy is the CPU array itself
+        self._margins = wp.zeros(2, dtype=wp.float64, device=device)
+        self._margin_values = self._margins.numpy() if self._on_host else np.zeros(2)
         self._n = -1
         self._n_rows = 0
         self._scalars: RowScalars | None = None
-        self._stale: float | None = None
-        self._sample_launch: wp.Launch | None = None
-        self._rows_launch: wp.Launch | None = None
+        self._sample_launch: HostLaunch | wp.Launch | None = None
+        self._rows_launch: HostLaunch | wp.Launch | None = None
         self._bound: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
@@ -128,6 +140,11 @@ class BarrierRowKernel:
     def n_row_points(self) -> int:
         """M, the points with rows (those not on the fixed base)."""
         return self._n_rows
+
+    @property
+    def launches(self) -> tuple[HostLaunch | wp.Launch | None, HostLaunch | wp.Launch | None]:
+        """The (sample, rows) launches of the current layout (HostLaunch on the CPU), None before one."""
+        return self._sample_launch, self._rows_launch
 
     @property
     def bound(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -211,15 +228,15 @@ class BarrierRowKernel:
             *self._packed[-1].launch_args(),
             self._packed[0].interpolant,
         ]
-        self._sample_launch = wp.launch(
+        sample_launch = wp.launch(
             barrier_kernels.sample_points,
             dim=n,
-            inputs=[*tables, self._local, self._joint, self._poses, wp.float64(0.0)],
+            inputs=[*tables, self._local, self._joint, self._poses, self._margins],
             outputs=[self._points, self._level_h, self._h],
             device=device,
             record_cmd=True,
         )
-        self._rows_launch = wp.launch(
+        rows_launch = wp.launch(
             barrier_kernels.barrier_rows,
             dim=n_rows,
             inputs=[
@@ -234,11 +251,14 @@ class BarrierRowKernel:
                 self._qdd_max,
                 wp.float64(1.0e-3),
                 barrier_kernels.RowParams(),
+                self._margins,
             ],
             outputs=[self._G, self._rhs],
             device=device,
             record_cmd=True,
         )
+        self._sample_launch = HostLaunch(sample_launch) if self._on_host else sample_launch
+        self._rows_launch = HostLaunch(rows_launch) if self._on_host else rows_launch
         if self._on_host:
             self._host_in = (self._poses.numpy(), self._v0.numpy(), self._w.numpy(), self._qd_prev.numpy())
             self._host_sampled = SampledPoints(
@@ -246,7 +266,7 @@ class BarrierRowKernel:
             )
             self._host_rows = BarrierRows(G=self._G.numpy(), rhs=self._rhs.numpy())
         self._n, self._n_rows = n, n_rows
-        self._scalars, self._stale, self._bound = None, None, None
+        self._scalars, self._bound = None, None
 
     def sample(self, poses: np.ndarray, stale_margin: float) -> SampledPoints:
         """World points and field values for joint poses (8, 4, 4) (world; 0 = base).
@@ -256,13 +276,12 @@ class BarrierRowKernel:
         """
         if self._sample_launch is None:
             raise RuntimeError("BarrierRowKernel.sample before set_samples")
-        if self._stale != stale_margin:
-            self._sample_launch.set_param_by_name("stale_margin", wp.float64(stale_margin))
-            self._stale = stale_margin
+        self._margin_values[barrier_kernels.MARGIN_STALE] = stale_margin
         if self._on_host:
             self._host_in[0][...] = poses
             self._sample_launch.launch()
             return self._host_sampled
+        self._margins.assign(wp.array(self._margin_values, dtype=wp.float64, device=self._device))
         self._poses.assign(wp.array(np.ascontiguousarray(poses), dtype=wp.mat44d, device=self._device))
         self._sample_launch.launch()
         return SampledPoints(points=self._points.numpy(), level_h=self._level_h.numpy(), h=self._h.numpy())
@@ -276,11 +295,16 @@ class BarrierRowKernel:
         """
         if self._rows_launch is None:
             raise RuntimeError("BarrierRowKernel.rows before set_samples")
-        if scalars != self._scalars:
-            self._rows_launch.set_param_by_name("dt", wp.float64(scalars.dt_s))
-            self._rows_launch.set_param_by_name("params", scalars.kernel_params())
-            self._qdd_max.assign(wp.array(np.asarray(scalars.qdd_max, dtype=np.float64), device=self._device))
+        last = self._scalars
+        if scalars is not last:  # FieldBarrier hands the same object while nothing changed
+            if last is None or scalars.launch_key != last.launch_key:
+                self._rows_launch.set_param_by_name("dt", wp.float64(scalars.dt_s))
+                self._rows_launch.set_param_by_name("params", scalars.kernel_params())
+            if last is None or scalars.qdd_max != last.qdd_max:
+                qdd_max = np.asarray(scalars.qdd_max, dtype=np.float64)
+                self._qdd_max.assign(wp.array(qdd_max, device=self._device))
             self._scalars = scalars
+        self._margin_values[barrier_kernels.MARGIN_ROWS] = scalars.margin
         if self._on_host:
             _, host_v0, host_w, host_qd = self._host_in
             host_v0[...] = spatial[:3].T
@@ -289,8 +313,74 @@ class BarrierRowKernel:
             self._rows_launch.launch()
             return self._host_rows
         device = self._device
+        self._margins.assign(wp.array(self._margin_values, dtype=wp.float64, device=device))
         self._v0.assign(wp.array(np.ascontiguousarray(spatial[:3].T), dtype=wp.vec3d, device=device))
         self._w.assign(wp.array(np.ascontiguousarray(spatial[3:].T), dtype=wp.vec3d, device=device))
         self._qd_prev.assign(wp.array(np.asarray(qd_prev, dtype=np.float64), dtype=wp.float64, device=device))
         self._rows_launch.launch()
         return BarrierRows(G=self._G.numpy(), rhs=self._rhs.numpy())
+
+
+class HostLaunch:
+    """A recorded CPU launch, replayed through the kernel's entry point with its argument struct built once.
+
+    `wp.Launch.launch` packs every argument into a fresh ctypes struct on each
+    call (~5 us for these kernels, twice a tick). This packs it when a
+    parameter is set (`set_param_by_name`) and then calls the same entry
+    point, with the same bounds and struct, that warp's own CPU path
+    (`invoke`) calls. It leans on warp internals (`Launch.params`, `.hooks`,
+    the kernel's struct cache), so it checks what it needs and otherwise
+    replays through `wp.Launch.launch`, as it does while a graph capture is active.
+    """
+
+    def __init__(self, launch: wp.Launch) -> None:
+        self.recorded = launch
+        self._call: Callable[[], object] | None = None
+        self._direct = True  # whether to try the entry point
+
+    @property
+    def direct(self) -> bool:
+        """Whether launches now go through the entry point with the packed struct (not warp's path)."""
+        return self._call is not None
+
+    def set_param_by_name(self, name: str, value: object) -> None:
+        self.recorded.set_param_by_name(name, value)
+        self._call = None
+
+    def launch(self) -> None:
+        call = self._call
+        if call is not None:
+            call()
+            return
+        self.recorded.launch()  # warp's own path; it also caches the struct type used below
+        if self._direct:
+            self._call = self._entry_point()
+            self._direct = self._call is not None
+
+    def _entry_point(self) -> Callable[[], object] | None:
+        launch = self.recorded
+        try:
+            from warp._src import context as warp_context
+
+            if not launch.device.is_cpu or launch.adjoint or launch.block_dim > 1:
+                return None
+            params = launch.params
+            cached = launch.kernel._invoke_cache.get((tuple(type(p) for p in params[1:]), False))
+            if cached is None:
+                return None
+            struct_type, fields = cached
+            args = struct_type()
+            for index, field in enumerate(fields):
+                setattr(args, field[0], params[1 + index])
+            forward, bounds = launch.hooks.forward, params[0]
+        except (AttributeError, ImportError, TypeError, ValueError):
+            return None
+        bounds_ref, args_ref = ctypes.byref(bounds), ctypes.byref(args)
+        runtime = warp_context.runtime
+
+        def call(keep: tuple[object, ...] = (args, bounds, params)) -> object:  # keep: the struct's owners
+            if runtime._apic_capture is not None:  # a graph capture records launches: warp's own path
+                return launch.launch()
+            return forward(bounds_ref, args_ref)
+
+        return call

@@ -167,6 +167,6 @@ class TickFigures:
             barrier_rows_used=self.barrier_rows_used,
             active_rows=sum(active.values()),
             active_blocks=active,
-            intervention_norm=math.sqrt(float(change @ change)),  # NaN without a nominal
+            intervention_norm=math.sqrt(float(change.dot(change))),  # NaN without a nominal
             input_errors=input_errors,
         )

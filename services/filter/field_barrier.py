@@ -34,7 +34,10 @@ the tests' reference.
 
 Staleness: `update(..., field_age_s)` lowers h by
 `BarrierConfig.stale_margin_per_s * field_age_s` in every row (and in the
-reported min h), so an older field asks for more clearance.
+reported min h), so an older field asks for more clearance; as that margin
+grows by stale_margin_per_s every second of age, each row's drift has
+-stale_margin_per_s in it (the time derivative of the margin), so h - margin
+is kept >= 0 while the field ages, not only at the age the rows were built.
 """
 
 from __future__ import annotations
@@ -50,6 +53,7 @@ from services.filter.barrier_rows import BarrierRowKernel, RowScalars
 from services.filter.config import BarrierConfig
 from services.filter.constraints.base import N_QD, N_VARS, Constraint, FilterState, Inequality
 from services.filter.constraints.point_barrier import PointBarrier
+from services.filter.finite import all_finite
 from services.filter.surface_samples import SurfaceSampleSet
 from services.poisson.queries import GridField
 from vlpsa import fr3
@@ -133,6 +137,7 @@ class FieldBarrier(Constraint):
         self._layout_version = -1
         self._groups: tuple[tuple[str, ...], np.ndarray] = ((), np.zeros(0, dtype=np.int64))
         self._has_row = np.zeros(0, dtype=bool)
+        self._row_groups: list[int] | None = None
         self._gripper_width_m: float | None = None
         self._spatial: np.ndarray | None = None
         self._stale_margin = 0.0
@@ -255,26 +260,32 @@ class FieldBarrier(Constraint):
             self._layout_version = samples.layout_version
             self._groups = (samples.group_names, samples.group_starts)
             self._has_row = samples.point_joint > 0
+            self._row_groups = _row_groups(self._has_row, self._groups[1])
             self._bind_kernel()
         kin_done = time.perf_counter()
         sampled = kernel.sample(poses, margin)
         query_done = time.perf_counter()
         self._forget_rows()
         h = sampled.h
-        if not np.isfinite(sampled.level_h).all():
+        if not all_finite(sampled.level_h):
             raise ValueError("FieldBarrier.update: the field has non-finite values at the samples")
         self._spatial, self._stale_margin = spatial, margin
         self._update_count += 1
         names, starts = self._groups
-        per_group = np.minimum.reduceat(h, starts) if h.size else np.zeros(0)
-        rows_h = h[self._has_row]
+        per_group = np.minimum.reduceat(h, starts).tolist() if h.size else []
+        row_groups = self._row_groups
+        if row_groups is not None:  # the row points are whole groups: min h from their minima (exact)
+            min_h = min([per_group[i] for i in row_groups]) if row_groups else math.nan
+        else:
+            rows_h = h[self._has_row]
+            min_h = float(rows_h.min()) if rows_h.size else math.nan
         end = time.perf_counter()
         self.last_update = BarrierUpdate(
             n_points=int(h.shape[0]),
             n_row_points=kernel.n_row_points,
             n_levels=kernel.n_levels,
-            min_h=float(rows_h.min()) if rows_h.size else math.nan,
-            min_h_per_group=dict(zip(names, per_group.tolist(), strict=True)),
+            min_h=min_h,
+            min_h_per_group=dict(zip(names, per_group, strict=True)),
             stale_margin=margin,
             field_age_s=age,
             kinematics_ms=(kin_done - start) * 1e3,
@@ -303,6 +314,7 @@ class FieldBarrier(Constraint):
             retreat_rad_s=config.retreat_rad_s,
             braking_share=config.braking_share,
             qdd_max=self._qdd_max,
+            stale_rate_per_s=config.stale_margin_per_s,
         )
         return self._scalars
 
@@ -346,7 +358,7 @@ class FieldBarrier(Constraint):
         if kernel is None or spatial is None:
             return None
         qd_prev = np.asarray(state.qd_prev, dtype=np.float64)
-        if qd_prev.shape != (N_QD,) or not np.isfinite(qd_prev).all():
+        if qd_prev.shape != (N_QD,) or not all_finite(qd_prev):
             raise ValueError(
                 f"FieldBarrier: qd_prev must be a finite ({N_QD},) vector, got {state.qd_prev!r}"
             )
@@ -358,7 +370,7 @@ class FieldBarrier(Constraint):
             start = time.perf_counter()
             out = kernel.rows(spatial, qd_prev, self.row_scalars(dt))
             shape = (kernel.n_levels, kernel.n_row_points)
-            if np.isfinite(out.rhs).all():  # the kernel marks a row with a non-finite entry by a NaN rhs
+            if all_finite(out.rhs):  # the kernel marks a row with a non-finite entry by a NaN rhs
                 bound = kernel.bound is not None
                 G, h = (out.G, out.rhs) if bound else (out.G.copy(), out.rhs.copy())
                 self._barrier.set_rows(G, h, shape, checked=True)
@@ -370,3 +382,18 @@ class FieldBarrier(Constraint):
             if self.last_update is not None:
                 self.last_update.rows_ms = (time.perf_counter() - start) * 1e3
         return self._rows
+
+
+def _row_groups(has_row: np.ndarray, starts: np.ndarray) -> list[int] | None:
+    """Indices of the sample groups with rows, or None unless every group is non-empty, all rows or none."""
+    ends = np.append(starts[1:], has_row.shape[0])
+    groups = []
+    for index, (start, end) in enumerate(zip(starts.tolist(), ends.tolist(), strict=True)):
+        if end <= start:
+            return None
+        rows = has_row[start:end]
+        if rows.all():
+            groups.append(index)
+        elif rows.any():
+            return None
+    return groups

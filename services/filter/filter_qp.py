@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.filter.constraints.base import N_QD, N_VARS, SLACK_INDEX, Inequality
+from services.filter.finite import all_finite
 from services.filter.joint_limit_rows import JointLimitRows
 from services.filter.pruning import PrunableRows
 
@@ -200,7 +201,7 @@ class QPWorkspace:
         `checked` is skipped (its rows were validated where they were built).
         """
         qp, fixed = self.qp, self.n_fixed
-        if not (np.isfinite(qp.G[:CLF_ROWS]).all() and np.isfinite(qp.h[:fixed]).all()):
+        if not (all_finite(qp.G[:CLF_ROWS]) and all_finite(qp.h[:fixed])):
             for name, rows in qp.rows.items():
                 if not (np.isfinite(qp.G[rows]).all() and np.isfinite(qp.h[rows]).all()):
                     return name

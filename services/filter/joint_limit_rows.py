@@ -24,8 +24,6 @@ from services.filter.constraints.velocity_limit import VelocityLimit
 from vlpsa import fr3
 
 _BOX_ROWS = 2 * N_QD
-# [-q; q]: distances to the upper (row 0) and lower (row 1) side are sign * q + offset
-_SIGN = np.array([[-1.0], [1.0]])
 
 
 def _box_g(n_blocks: int) -> np.ndarray:
@@ -50,7 +48,7 @@ class JointLimitRows:
             margin_rad=limits.position_margin_rad, braking_fraction=limits.braking_fraction
         )
         self._blocks: tuple[Constraint, ...] = (velocity, position_velocity, acceleration, position)
-        self._velocity_h = np.concatenate([velocity.limit, velocity.limit])
+        self._velocity_rows = np.stack([velocity.limit, velocity.limit])  # (2, 7): upper; -lower
         params = position_velocity.params
         self._pv_offset = np.stack([params.q_upper, -params.q_lower])  # (2, 7)
         self._pv_decel2 = 2.0 * params.deceleration
@@ -65,8 +63,18 @@ class JointLimitRows:
         brake_decel = limits.braking_fraction * fr3.QDD_MAX
         self._pos_brake2 = 2.0 * brake_decel if np.any(brake_decel > 0.0) else None
         self._qdd_max = fr3.QDD_MAX.copy()
-        self._work = np.empty((2, N_QD))
         self._G = _box_g(len(self._blocks))
+        # write_h evaluates both q-dependent blocks in one (4, 7) pass: distances, max(., 0), then the
+        # square roots of [2 decel d (position-velocity); 2 braking decel d (position)]. As
+        # max(c d, 0) = c max(d, 0) for c > 0 (PositionVelocityParams checks decel > 0), these are the
+        # numbers of `_position_velocity` and `_position`, bit for bit.
+        self._sign4 = np.array([[-1.0], [1.0], [-1.0], [1.0]])  # upper side: -q + offset, lower: q + offset
+        self._offset4 = np.concatenate([self._pv_offset, self._pos_offset])
+        brake2 = self._pos_brake2 if self._pos_brake2 is not None else np.zeros(N_QD)
+        self._scale4 = np.stack([self._pv_decel2, self._pv_decel2, brake2, brake2])
+        self._work4 = np.empty((4, N_QD))
+        self._step: tuple[float, np.ndarray] | None = None
+        self._checked_out: np.ndarray | None = None
 
     @property
     def blocks(self) -> tuple[Constraint, ...]:
@@ -98,42 +106,32 @@ class JointLimitRows:
         Raises:
             ValueError: out is not a C-contiguous (56,) array (a reshape would copy it).
         """
-        if out.shape != (self.n_rows,) or not out.flags.c_contiguous:
-            raise ValueError(
-                f"JointLimitRows.write_h: out must be C-contiguous ({self.n_rows},), got {out.shape}"
-            )
+        if out is not self._checked_out:  # the filter passes the same view every tick
+            if out.shape != (self.n_rows,) or not out.flags.c_contiguous:
+                raise ValueError(
+                    f"JointLimitRows.write_h: out must be C-contiguous ({self.n_rows},), got {out.shape}"
+                )
+            self._checked_out = out
         rows = out.reshape(len(self._blocks), 2, N_QD)  # block, side (upper; -lower), joint
-        rows[0] = self._velocity_h.reshape(2, N_QD)
-        self._position_velocity(q, rows[1])
-        step = self._qdd_max * dt_s
-        np.add(qd_prev, step, out=rows[2, 0])
-        np.subtract(step, qd_prev, out=rows[2, 1])
-        self._position(q, dt_s, rows[3])
-
-    def _position_velocity(self, q: np.ndarray, out: np.ndarray) -> None:
-        """Per side max(min(qd_max, max(0, sqrt(max(0, 2 decel d)) - offset)) - tol, 0), d away.
-
-        Written as min(max(sqrt(...) - offset, tol), qd_max) - tol: the same numbers (qd_max > tol).
-        """
-        distance = out
-        np.multiply(_SIGN, q, out=distance)
-        distance += self._pv_offset
-        distance *= self._pv_decel2
-        np.maximum(distance, 0.0, out=distance)
-        np.sqrt(distance, out=distance)
-        distance -= self._pv_velocity_offset
-        np.maximum(distance, self._pv_tolerance, out=distance)
-        np.minimum(distance, self._pv_qd_max, out=distance)
-        distance -= self._pv_tolerance
-
-    def _position(self, q: np.ndarray, dt_s: float, out: np.ndarray) -> None:
-        """min(d / dt, sqrt(2 braking decel d)) per side, d = max(distance to the margin, 0)."""
-        distance = self._work
-        np.multiply(_SIGN, q, out=distance)
-        distance += self._pos_offset
-        np.maximum(distance, 0.0, out=distance)
-        np.divide(distance, dt_s, out=out)
+        rows[0] = self._velocity_rows
+        step = self._step
+        if step is None or step[0] != dt_s:
+            step = self._step = (dt_s, self._qdd_max * dt_s)
+        np.add(qd_prev, step[1], out=rows[2, 0])
+        np.subtract(step[1], qd_prev, out=rows[2, 1])
+        # the position-velocity (rows[1]) and position (rows[3]) blocks together, as `__init__` says
+        work = self._work4
+        np.multiply(self._sign4, q, out=work)
+        work += self._offset4
+        np.maximum(work, 0.0, out=work)
+        position = rows[3]
+        np.divide(work[2:], dt_s, out=position)
+        work *= self._scale4
+        np.sqrt(work, out=work)
+        velocity = rows[1]
+        np.subtract(work[:2], self._pv_velocity_offset, out=velocity)
+        np.maximum(velocity, self._pv_tolerance, out=velocity)
+        np.minimum(velocity, self._pv_qd_max, out=velocity)
+        velocity -= self._pv_tolerance
         if self._pos_brake2 is not None:
-            distance *= self._pos_brake2
-            np.sqrt(distance, out=distance)
-            np.minimum(out, distance, out=out)
+            np.minimum(position, work[2:], out=position)

@@ -63,12 +63,16 @@ class PrunableRows:
         fixed: indices of the fixed rows, ascending (read-only).
         candidates: indices of the prunable rows, ascending (read-only).
         span: (start, stop) when the candidates are one contiguous range, else None.
+        fixed_first: the candidates are one range after every fixed row (the filter's
+            layout: CLF and limits, then the barrier blocks), so the sorted rows of a
+            round are the fixed rows followed by the sorted picks.
     """
 
     mask: np.ndarray
     fixed: np.ndarray
     candidates: np.ndarray
     span: tuple[int, int] | None
+    fixed_first: bool = False
 
     @classmethod
     def from_mask(cls, mask: np.ndarray) -> PrunableRows:
@@ -82,7 +86,8 @@ class PrunableRows:
             span = (int(candidates[0]), int(candidates[-1]) + 1)
         for array in (mask, fixed, candidates):
             array.setflags(write=False)
-        return cls(mask=mask, fixed=fixed, candidates=candidates, span=span)
+        fixed_first = span is not None and (fixed.size == 0 or int(fixed[-1]) < span[0])
+        return cls(mask=mask, fixed=fixed, candidates=candidates, span=span, fixed_first=fixed_first)
 
 
 def prunable_mask(qp: FilterQP, names: Sequence[str]) -> np.ndarray:
@@ -160,6 +165,9 @@ class PrunedSolver:
             start, stop = split.span
             picked = np.argpartition(slack[start:stop], self._k - 1)[: self._k]
             picked += start
+            if split.fixed_first:  # every fixed row comes before every pick: sort the picks only
+                picked.sort()
+                return np.concatenate([split.fixed, picked])
         else:
             picked = candidates[np.argpartition(slack[candidates], self._k - 1)[: self._k]]
         rows = np.concatenate([split.fixed, picked])
@@ -188,7 +196,7 @@ class PrunedSolver:
         if z_ref is None:
             slack = h
         else:
-            slack = G @ z_ref
+            slack = G.dot(z_ref)  # ndarray.dot: the BLAS call of `@`, less overhead
             np.subtract(h, slack, out=slack)
         rows = self._first_rows(split, slack)
         total_ms = 0.0
@@ -201,13 +209,16 @@ class PrunedSolver:
             if not result.ok:
                 failed = QPBackend.failed(n, result.status, total_ms, f"round {round_index}: {result.detail}")
                 return PrunedSolve(result=failed, rows_used=rows, rounds=round_index, max_violation=np.nan)
-            violation = G @ result.x
+            violation = G.dot(result.x)
             violation -= h
             worst = float(violation.max(initial=-np.inf))
             if worst <= self._tol:
-                solved = QPResult(x=result.x, status=QPStatus.SOLVED, solve_ms=total_ms, detail=result.detail)
+                if round_index > 1:  # a first round's result already says all of this
+                    result = QPResult(
+                        x=result.x, status=QPStatus.SOLVED, solve_ms=total_ms, detail=result.detail
+                    )
                 return PrunedSolve(
-                    result=solved,
+                    result=result,
                     rows_used=rows,
                     rounds=round_index,
                     max_violation=worst,

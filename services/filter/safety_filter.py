@@ -44,6 +44,7 @@ from services.filter.config import FilterConfig
 from services.filter.constraints.base import N_QD, SLACK_INDEX, Constraint, FilterState, Inequality
 from services.filter.diagnostics import FilterDiagnostics, FilterOutput, FilterStatus, TickFigures
 from services.filter.filter_qp import FilterQP, QPWorkspace, build_filter_qp
+from services.filter.finite import all_finite
 from services.filter.joint_limit_rows import JointLimitRows
 from services.filter.pruning import PrunedSolver
 from services.filter.qp.base import QPBackend, QPResult, QPStatus
@@ -105,7 +106,7 @@ def _checked_vector(value: object, size: int) -> tuple[np.ndarray | None, str]:
         return None, "is not numeric"
     if array.shape != (size,):
         return None, f"has shape {array.shape}, expected ({size},)"
-    if not np.isfinite(array).all():
+    if not all_finite(array):
         return None, "has non-finite entries"
     return array, ""
 
@@ -443,7 +444,7 @@ class SafetyFilter:
             detail = f"QP {result.status.value} ({result.detail})"
             return self._brake(qd_prev, FilterStatus.INFEASIBLE_BRAKE, detail, figures)
         if violation is None:
-            violation = qp.G @ result.x
+            violation = qp.G.dot(result.x)
             violation -= qp.h
         worst = float(violation.max(initial=0.0))
         if not worst <= self._config.qp.constraint_tol:  # also catches NaN
@@ -499,7 +500,7 @@ class SafetyFilter:
         violation, so the caller does not redo it.
         """
         start = time.perf_counter()
-        violation = qp.G @ z_tracking
+        violation = qp.G.dot(z_tracking)  # ndarray.dot: the BLAS call of `@`, less overhead
         violation -= qp.h
         if violation.max(initial=-np.inf) <= _EXACT_TOL:
             solve_ms = (time.perf_counter() - start) * 1e3

@@ -21,6 +21,7 @@ delta = c * s in V-rate units.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +32,11 @@ from services.filter.constraints.base import N_QD, N_VARS, SLACK_INDEX, Inequali
 from services.filter.trajectory import DesiredState
 
 _ROW_SCALE_EPS = 1e-6
+
+try:  # np.linalg.solve's LAPACK gufunc itself (numpy is pinned; the wrapper is the fallback)
+    from numpy.linalg._umath_linalg import solve1 as _solve1
+except ImportError:  # pragma: no cover - another numpy layout
+    _solve1 = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -67,10 +73,10 @@ class ClfRows:
             slack_weight: p.
         """
         g = self.inequality.G[0, :N_QD]
-        excess = float(g @ self.nominal_qd - self.inequality.h[0])
+        excess = float(g.dot(self.nominal_qd) - self.inequality.h[0])
         if excess <= 0.0:
             return self.nominal_qd.copy(), 0.0
-        mu = excess / (float(g @ g) / joint_velocity_weight + 1.0 / slack_weight)
+        mu = excess / (float(g.dot(g)) / joint_velocity_weight + 1.0 / slack_weight)
         return self.nominal_qd - (mu / joint_velocity_weight) * g, mu / slack_weight
 
     @property
@@ -88,6 +94,12 @@ class ClfTracking:
     def __init__(self, config: TrackingConfig) -> None:
         self._config = config
         self._k = np.concatenate([np.full(3, config.position_weight), np.full(3, config.rotation_weight)])
+        # per-tick constants: lambda^2 I of the damped inverse, and the CLF rows' fixed entries
+        self._damping_eye = config.damping**2 * np.eye(6)
+        self._rows_template = np.zeros((2, N_VARS))
+        self._rows_template[:, SLACK_INDEX] = -1.0
+        self._clf_rate = float(config.clf_rate)
+        self._nominal_gain = float(config.nominal_gain)
 
     @property
     def weights(self) -> np.ndarray:
@@ -110,25 +122,38 @@ class ClfTracking:
             jacobian: (6, 7) world-aligned TCP Jacobian [linear; angular].
             desired: x_d and its twist at this tick.
         """
-        error = self.pose_error(position, rotation, desired)
+        # the same operations as pose_error, into one buffer
+        error = np.empty(6)
+        np.subtract(desired.position, position, out=error[:3])
+        # ndarray.dot: the BLAS calls of `@` (the same numbers) without the matmul ufunc's overhead
+        error[3:] = pin.log3(desired.rotation.dot(rotation.T))
         k_e = self._k * error
-        value = 0.5 * float(error @ k_e)
-        a = jacobian.T @ k_e  # dV/dt = k_e . xdot_d - a . qd
-        scale = max(float(np.linalg.norm(a)), _ROW_SCALE_EPS)
-        rhs = (-self._config.clf_rate * value - float(k_e @ desired.twist)) / scale
-        G = np.zeros((2, N_VARS))
-        G[0, :N_QD] = -a / scale
-        G[0, SLACK_INDEX] = -1.0
-        G[1, SLACK_INDEX] = -1.0
-        h = np.array([rhs, 0.0])
+        value = 0.5 * float(error.dot(k_e))
+        a = jacobian.T.dot(k_e)  # dV/dt = k_e . xdot_d - a . qd
+        scale = max(math.sqrt(float(a.dot(a))), _ROW_SCALE_EPS)  # = np.linalg.norm(a), without its overhead
+        twist = desired.twist
+        rhs = (-self._clf_rate * value - float(k_e.dot(twist))) / scale
+        G = self._rows_template.copy()
+        np.divide(a, -scale, out=G[0, :N_QD])  # = -a / scale: IEEE division is sign-symmetric
         return ClfRows(
-            inequality=Inequality(G=G, h=h),
+            inequality=Inequality(G=G, h=np.array([rhs, 0.0])),
             error=error,
             value=value,
             row_scale=scale,
-            nominal_qd=self._nominal(jacobian, desired.twist + self._config.nominal_gain * error),
+            nominal_qd=self._nominal(jacobian, twist + self._nominal_gain * error),
         )
 
     def _nominal(self, jacobian: np.ndarray, twist: np.ndarray) -> np.ndarray:
-        lam2 = self._config.damping**2
-        return jacobian.T @ np.linalg.solve(jacobian @ jacobian.T + lam2 * np.eye(6), twist)
+        """J^T (J J^T + lambda^2 I)^-1 twist.
+
+        np.linalg.solve's own LAPACK kernel (gesv), called without its Python
+        wrapper (~4 us a tick): J J^T + lambda^2 I is symmetric positive definite
+        (damping > 0, TrackingConfig checks it), so the wrapper's singular-matrix
+        error cannot occur, and a non-finite J gives a non-finite command, which
+        the filter's row check rejects.
+        """
+        system = jacobian.dot(jacobian.T)
+        system += self._damping_eye
+        if _solve1 is None:  # pragma: no cover
+            return jacobian.T.dot(np.linalg.solve(system, twist))
+        return jacobian.T.dot(_solve1(system, twist, signature="dd->d"))

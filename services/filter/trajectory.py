@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -83,6 +84,13 @@ class DesiredTrajectory:
         self._angular_rates = np.array(
             [pin.log3(self._rotations[k + 1] @ self._rotations[k].T) / self._dt for k in range(n_seg)]
         ).reshape(n_seg, 3)
+        # per-tick lookups: the rows as views, the grippers as floats (the same numbers, less indexing)
+        self._n_seg = n_seg
+        self._segments = [
+            (self._positions[k], self._rotations[k], self._linear_rates[k], self._angular_rates[k])
+            for k in range(n_seg)
+        ]
+        self._gripper_values = [float(g) for g in self._grippers]
 
     @classmethod
     def from_chunk(cls, chunk: ActionChunk) -> DesiredTrajectory:
@@ -139,7 +147,7 @@ class DesiredTrajectory:
 
     def sample(self, time_s: float) -> DesiredState:
         """x_d, its twist and the gripper value at `time_s` (s)."""
-        n_seg = self._positions.shape[0] - 1
+        n_seg = self._n_seg
         tau = (time_s - self._t0) / self._dt
         nearest = round(tau)
         if abs(tau - nearest) < _WAYPOINT_SNAP:  # a time meant to be on a waypoint is on it
@@ -153,13 +161,15 @@ class DesiredTrajectory:
                 angular_velocity=np.zeros(3),
                 gripper=float(self._grippers[k]),
             )
-        k = min(int(np.floor(tau)), n_seg - 1)
+        k = min(math.floor(tau), n_seg - 1)
         s = tau - k
         ds = s * self._dt
+        position, rotation, linear_rate, angular_rate = self._segments[k]
+        grippers = self._gripper_values
         return DesiredState(
-            position=self._positions[k] + ds * self._linear_rates[k],
-            rotation=pin.exp3(ds * self._angular_rates[k]) @ self._rotations[k],
-            linear_velocity=self._linear_rates[k].copy(),
-            angular_velocity=self._angular_rates[k].copy(),
-            gripper=float((1.0 - s) * self._grippers[k] + s * self._grippers[k + 1]),
+            position=position + ds * linear_rate,
+            rotation=pin.exp3(ds * angular_rate).dot(rotation),
+            linear_velocity=linear_rate.copy(),
+            angular_velocity=angular_rate.copy(),
+            gripper=float((1.0 - s) * grippers[k] + s * grippers[k + 1]),
         )

@@ -123,9 +123,10 @@ def make_filter(
     barrier: bool,
     alpha_per_s: float = 5.0,
     tracking: TrackingConfig | None = None,
+    stale_margin_per_s: float = BarrierConfig.stale_margin_per_s,
 ) -> SafetyFilter:
     """The filter with the field barrier on `samples`, or without any barrier (default tracking if None)."""
-    config = BarrierConfig(enabled=barrier, alpha_per_s=alpha_per_s)
+    config = BarrierConfig(enabled=barrier, alpha_per_s=alpha_per_s, stale_margin_per_s=stale_margin_per_s)
     filter_config = FilterConfig(barrier=config, tracking=tracking or TrackingConfig())
     if not barrier:
         return SafetyFilter(filter_config, kinematics)
@@ -252,7 +253,11 @@ def run_scene(
     """
     sim = Simulation(SimConfig(scene=scene))
     samples = robot_samples(kinematics, cache_dir)
-    filt = make_filter(kinematics, samples, barrier=barrier, tracking=tracking)
+    # a static scene's field is exact and current on every tick (run_closed_loop stamps it now): it never
+    # ages, so it gets no stale margin (whose rows assume a margin growing at its rate, r / alpha of h
+    # held in reserve); a moving scene's field ages between solves and keeps the default margin
+    stale = BarrierConfig.stale_margin_per_s if sim.scene.dynamic else 0.0
+    filt = make_filter(kinematics, samples, barrier=barrier, tracking=tracking, stale_margin_per_s=stale)
     exclude: tuple[str, ...] = ()
     watcher = None
     if held:

@@ -108,8 +108,11 @@ def test_barrier_keeps_every_sample_out_of_the_wall(
     assert filt.field_barrier is barrier and filt.barriers == [barrier]
     barrier.set_field([_plane_field(x_wall)])
     run = _run(filt, samples, chunk, x_wall)
-    assert run["min_distance"].min() > 0.0  # h = x_wall - x: the samples settle at the clearance margin
-    assert run["min_distance"].min() < 0.01  # it was pushed up to the wall, not stopped far away
+    # h = x_wall - x: the samples settle where alpha (h - clearance) = the stale margin's rate r (the rows
+    # keep h - margin >= 0 as if the field aged; this one is fresh every tick), r / alpha from the wall
+    standoff = barrier.config.stale_margin_per_s / ALPHA
+    assert run["min_distance"].min() > standoff
+    assert run["min_distance"].min() < standoff + 0.01  # it was pushed up to that, not stopped far away
     ok = sum(s is FilterStatus.OK for s in run["statuses"])
     assert ok == len(run["statuses"]), set(run["statuses"])
     cost = run["cost_ms"]
@@ -162,8 +165,9 @@ def test_dual_level_rows_follow_the_or_composition(
     h_c, h_f = x_wall - points[:, 0], np.where(inside, x_wall + 0.02 - points[:, 0], 0.0)
     h = np.maximum(h_c, h_f)
     clearance = barrier.config.clearance_margin  # at rest: no drift, no braking margin
-    np.testing.assert_allclose(rows.h[:m], ALPHA * (h + (h - h_c) - clearance), atol=1e-4)
-    np.testing.assert_allclose(rows.h[m:], ALPHA * (h + (h - h_f) - clearance), atol=1e-4)
+    rate = barrier.config.stale_margin_per_s  # the stale margin's growth, in every row's drift
+    np.testing.assert_allclose(rows.h[:m], ALPHA * (h + (h - h_c) - clearance) - rate, atol=1e-4)
+    np.testing.assert_allclose(rows.h[m:], ALPHA * (h + (h - h_f) - clearance) - rate, atol=1e-4)
     # the fine level's rows are the composed CBF (no gap) wherever the fine window holds the sample
     jac_x = samples.jacobians(fr3.Q_HOME)[moving, 0, :]
     np.testing.assert_allclose(rows.G[m:, :7][inside], jac_x[inside], atol=1e-5)
@@ -264,6 +268,7 @@ def _reference_rows(
         retreat_rad_s=config.retreat_rad_s,
         braking_share=config.braking_share,
         qdd_max=fr3.QDD_MAX,
+        stale_rate_per_s=config.stale_margin_per_s,
     )
     rows = discrete_barrier_rows(
         h=h,
@@ -464,7 +469,8 @@ def test_samples_that_cannot_move_never_make_a_stale_field_infeasible(
     assert update.n_row_points < update.n_points
     assert statuses == [FilterStatus.OK] * 1500, set(statuses)
     assert min(min_h) > -margin  # every row sample stayed above the table (h - margin > -margin)
-    assert 0.1 < min(hand_z) < 0.12  # lowered towards the table's buffer, held off it
+    standoff = barrier.config.stale_margin_per_s / ALPHA  # the rows' allowance for a margin that grows
+    assert 0.1 < min(hand_z) < 0.12 + standoff  # lowered towards the table's buffer, held off it
 
 
 def _slab_field() -> GridField:
@@ -533,4 +539,45 @@ def test_no_sample_h_falls_faster_than_one_minus_alpha_dt_per_tick(
     assert statuses == [FilterStatus.OK] * 1500, set(statuses)
     assert worst_kept >= -1e-7  # float32 field values
     assert capped_ticks < 50
-    assert 0.0 < min_h < 2e-3  # held off, but pushed up to the slab
+    standoff = barrier.config.stale_margin_per_s / ALPHA  # the rows' allowance for a margin that grows
+    assert standoff < min_h < standoff + 2e-3  # held off, but pushed up to that standoff from the slab
+
+
+def test_cpu_launches_replay_through_the_entry_point_with_warps_numbers(
+    samples: SurfaceSampleSet, x_wall: float
+) -> None:
+    """HostLaunch (the packed struct, the kernel's entry point) writes what warp's own launch writes,
+    also after a parameter is set and for margins that change every call."""
+    from services.filter.barrier_rows import BarrierRowKernel, HostLaunch, RowScalars
+
+    kernel = BarrierRowKernel(list(_dual_fields()), "tricubic")
+    kernel.set_samples(samples.local_points, samples.point_joint)
+    sample_launch, rows_launch = kernel.launches
+    assert isinstance(sample_launch, HostLaunch) and isinstance(rows_launch, HostLaunch)
+    rng = np.random.default_rng(7)
+    config = BarrierConfig()
+    for dt in (1e-3, 2e-3):  # a new dt sets the rows launch's parameters: the struct is packed again
+        scalars = RowScalars(
+            alpha_per_s=ALPHA,
+            dt_s=dt,
+            margin=2e-3,
+            retreat_rad_s=config.retreat_rad_s,
+            braking_share=config.braking_share,
+            qdd_max=tuple(fr3.QDD_MAX),
+            stale_rate_per_s=0.05,
+        )
+        for tick in range(3):
+            q = fr3.Q_HOME + rng.uniform(-0.3, 0.3, 7)
+            qd_prev = rng.uniform(-0.5, 0.5, 7)
+            poses, spatial = samples.kinematics.joint_frames(q)
+            sampled = kernel.sample(poses, 1e-3 * tick)
+            h = sampled.h.copy()
+            rows = kernel.rows(spatial, qd_prev, scalars)
+            G, rhs = rows.G.copy(), rows.rhs.copy()
+            assert sample_launch.direct and rows_launch.direct  # after the first launch of each setting
+            sample_launch.recorded.launch()  # warp's own path, same inputs
+            np.testing.assert_array_equal(sampled.h, h)
+            rows_launch.recorded.launch()
+            np.testing.assert_array_equal(rows.G, G)
+            np.testing.assert_array_equal(rows.rhs, rhs)
+            assert np.isfinite(rhs).all() and np.ptp(h) > 0.0

@@ -109,7 +109,7 @@ def test_field_with_nan_values_brakes_and_is_counted(
 def test_field_age_reaches_every_barrier_row(
     kin: FR3Kinematics, samples: SurfaceSampleSet, samples_config: SurfaceSamplesConfig, x_wall: float
 ) -> None:
-    rate = 0.5  # field units per s
+    rate = 0.05  # field units per s (small enough that no row near the wall is capped, fresh or old)
     filt, barrier = _filter(kin, samples, samples_config, stale_margin_per_s=rate)
     barrier.set_field([_plane_field(x_wall)])
     chunk = _hold_chunk(kin, fr3.Q_HOME)

@@ -44,6 +44,8 @@ class DiscreteRowParams:
         retreat_rad_s: beta, the most joint speed the margins may demand along a row (rad/s).
         braking_share: c in (0, 1], the share of qdd_max a row counts on.
         qdd_max: (7,) joint acceleration limits (rad/s^2).
+        stale_rate_per_s: r >= 0, how fast the stale part of m grows as the field
+            ages (field units / s; `BarrierConfig.stale_margin_per_s`).
     """
 
     alpha_per_s: float
@@ -52,6 +54,7 @@ class DiscreteRowParams:
     retreat_rad_s: float
     braking_share: float
     qdd_max: np.ndarray
+    stale_rate_per_s: float = 0.0
 
 
 def discrete_barrier_rows(
@@ -74,9 +77,12 @@ def discrete_barrier_rows(
 
         h_l(next) >= h_l(y) - alpha dt (x - m - b),     x = h(y) + Delta_l(y),
 
-    i.e. the row -s . qd <= rhs with rhs = alpha (x - m - b) + drift, drift =
+    i.e. the row -s . qd <= rhs with rhs = alpha (x - m - b) + drift - r, drift =
     (h_l(y_p) - h_l(y)) / dt + dh_l/dt(y_p) - s . qd_prev. As dt -> 0 with
-    m = b = 0 it is the paper's row. The margins: m (stale + clearance) and b =
+    m = b = r = 0 it is the paper's row. The stale part of m grows at r while
+    the field ages (m(t) = r age(t) + clearance), so the condition on h - m
+    has dm/dt = r in its drift: without it, a sample held against a growing
+    margin would lag it by r / alpha. The margins: m (stale + clearance) and b =
     max(-s . qd_prev, 0)^2 / (2 A), the h a sample approaching at rate
     -s . qd_prev uses up when braked at A = c sum_k |s_k| qdd_max_k. Then, in order:
 
@@ -126,7 +132,7 @@ def discrete_barrier_rows(
         brake = np.where(share > 0.0, approach**2 / (2.0 * share), 0.0)
     x = 2.0 * h - level_h
     drift = (ahead_h - level_h) / dt + ahead_dh_dt - along
-    full = alpha * (x - params.margin - brake) + drift
+    full = alpha * (x - params.margin - brake) + drift - params.stale_rate_per_s
     plain = alpha * x + drift
     rhs = np.maximum(full, np.minimum(plain, -params.retreat_rad_s * norm))
     rhs = np.maximum(rhs, -along - share * dt)
@@ -171,6 +177,7 @@ class PointBarrier(Constraint):
             raise ValueError(f"PointBarrier: alpha_per_s must be finite and > 0, got {alpha_per_s!r}")
         self._alpha = float(alpha_per_s)
         self._rows: Inequality | None = None
+        self._last_rows: Inequality | None = None
         self._shape: tuple[int, int] = (0, 0)
 
     @property
@@ -255,13 +262,15 @@ class PointBarrier(Constraint):
         Raises:
             ValueError: wrong shape or a non-finite entry (the stored rows are then kept).
         """
-        levels, points = (int(v) for v in shape)
+        levels, points = int(shape[0]), int(shape[1])
         n_rows = levels * points
         if G.shape != (n_rows, N_VARS) or h.shape != (n_rows,):
             raise ValueError(f"PointBarrier.set_rows: G {G.shape} and h {h.shape} for shape {shape}")
         if not checked and not (np.isfinite(G).all() and np.isfinite(h).all()):
             raise ValueError("PointBarrier.set_rows: rows have non-finite entries")
-        self._rows, self._shape = Inequality(G=G, h=h), (levels, points)
+        last = self._last_rows  # rows rebuilt in the same arrays (the field barrier's bound slot) every tick
+        rows = last if last is not None and last.G is G and last.h is h else Inequality(G=G, h=h)
+        self._rows, self._shape, self._last_rows = rows, (levels, points), rows
 
     def compute_qp_inequalities(self, state: FilterState, dt_s: float) -> Inequality | None:
         """The stored rows (independent of state and dt), None when empty."""

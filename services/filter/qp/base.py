@@ -8,6 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.filter.finite import all_finite
+
 
 class QPStatus(enum.StrEnum):
     """Outcome of one solve, common to every backend."""
@@ -36,7 +38,7 @@ class QPResult:
 
     @property
     def ok(self) -> bool:
-        return self.status == QPStatus.SOLVED and bool(np.isfinite(self.x).all())
+        return self.status == QPStatus.SOLVED and all_finite(np.asarray(self.x, dtype=float))
 
 
 class QPBackend(abc.ABC):

@@ -80,8 +80,9 @@ class DaqpBackend(QPBackend):
         if common != QPStatus.SOLVED:
             self._model, self._shape = None, None  # drop the warm start after a failure
             return self.failed(n, common, solve_ms, f"daqp: exit flag {exitflag}")
+        # x is a fresh float64 array of the model's (it copies its buffer), so it is not copied again
         return QPResult(
-            x=np.array(x, dtype=float), status=common, solve_ms=solve_ms, detail=f"exit flag {exitflag}"
+            x=np.asarray(x, dtype=float), status=common, solve_ms=solve_ms, detail=f"exit flag {exitflag}"
         )
 
 
