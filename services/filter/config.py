@@ -187,7 +187,10 @@ class BarrierConfig:
             slope PoissonConfig.dh0 aims at. Default 0.0625 m^2/s = 0.25 m x
             0.25 m/s (the fastest unmodelled approach assumed, a slow reach):
             at 0.1 s of age the margin is 6.25e-3 m^2, 2.5 cm of clearance at
-            that slope. 0 disables it.
+            that slope. The rows also carry the margin's growth (-rate in each
+            row's drift), so h - margin stays >= 0 while the field ages; the
+            price is a standoff of about rate / alpha in h at rest (0.0125 m^2
+            at the default alpha 5). 0 disables it.
         interpolant: h and grad h of the rows, a name in
             services.poisson.queries.INTERPOLANTS. "tricubic" (C1, its
             gradient the exact derivative of its h) is the one whose one-tick
