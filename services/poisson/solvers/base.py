@@ -161,9 +161,7 @@ class FieldSolver(abc.ABC):
         """A tiled reduction kernel over every cell (see `kernels.tiled_cell`), grids as flat views."""
         width = TILE_WIDTH if self._device.is_cuda else 1
         blocks = -(-self._n // (width * kernels.CELLS_PER_THREAD))
-        wp.launch_tiled(
-            kernel, dim=[blocks], inputs=self._cells(inputs), block_dim=width, device=self._device
-        )
+        self._launch(kernel, [blocks, width], self._cells(inputs), block_dim=width)  # = wp.launch_tiled
 
     def _dot_into(self, a: wp.array, b: wp.array, out: wp.array) -> None:
         """out[0] = sum(a * b) in float64 over two grids of the finest shape (launches only: capturable)."""
