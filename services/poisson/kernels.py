@@ -331,19 +331,33 @@ def coarsest_relax(
 # ----------------------------------------------------------------- sums
 #
 # Reductions are tiled launches (`wp.launch_tiled(kernel, [blocks], block_dim=B)`):
-# lane l of block k covers cells k B CELLS_PER_THREAD + l + m B, m < CELLS_PER_THREAD
+# lane l of block k covers cells k B L + l + m B, m < L (L = `cells_per_lane(B)`)
 # (neighbouring lanes read neighbouring cells), sums in float64, and the block
 # adds its `wp.tile_sum` to the 1-element output with one atomic. B is 1 on the
 # CPU (Warp's CPU tiles are one lane wide unless enabled).
 
-CELLS_PER_THREAD = 8
+CELLS_PER_THREAD = 8  # per CUDA lane
+CELLS_PER_CPU_BLOCK = 4096  # per one-lane CPU block: fewer tile sums and atomics
+
+
+def cells_per_lane(width: int) -> int:
+    """Cells each lane of a tiled reduction covers, for blocks of `width` lanes (host side)."""
+    return CELLS_PER_THREAD if width > 1 else CELLS_PER_CPU_BLOCK
+
+
+@wp.func
+def lane_cells() -> int:
+    """`cells_per_lane(wp.block_dim())`, in a kernel."""
+    if wp.block_dim() > 1:
+        return CELLS_PER_THREAD
+    return CELLS_PER_CPU_BLOCK
 
 
 @wp.func
 def tiled_cell(block: int, lane: int, m: int) -> int:
     """The m-th cell of lane `lane` of block `block` in a tiled reduction."""
     width = wp.block_dim()
-    return block * width * CELLS_PER_THREAD + lane + m * width
+    return block * width * lane_cells() + lane + m * width
 
 
 @wp.kernel
@@ -359,7 +373,7 @@ def dot(a: wp.array(dtype=wp.float32), b: wp.array(dtype=wp.float32), out: wp.ar
     """out[0] += sum(a * b) in float64 over flat arrays (zero out first). Tiled launch."""
     block, lane = wp.tid()
     acc = wp.float64(0.0)
-    for m in range(CELLS_PER_THREAD):
+    for m in range(lane_cells()):
         c = tiled_cell(block, lane, m)
         if c < a.shape[0]:
             acc += wp.float64(a[c]) * wp.float64(b[c])
@@ -379,7 +393,7 @@ def operator_dot(
     """q = A p (0 off the free cells) and pq[0] += p . q in float64 (zero pq first). Flat; tiled launch."""
     block, lane = wp.tid()
     acc = wp.float64(0.0)
-    for m in range(CELLS_PER_THREAD):
+    for m in range(lane_cells()):
         c = tiled_cell(block, lane, m)
         if c < p.shape[0]:
             v = wp.float32(0.0)
@@ -410,7 +424,7 @@ def residual64_norm(
     """
     block, lane = wp.tid()
     acc = wp.float64(0.0)
-    for m in range(CELLS_PER_THREAD):
+    for m in range(lane_cells()):
         c = tiled_cell(block, lane, m)
         if c < x.shape[0]:
             v = wp.float64(0.0)
@@ -443,7 +457,7 @@ def cg_step_solution(
     if pq[0] != wp.float64(0.0):
         alpha = rz[0] / pq[0]
     acc = wp.float64(0.0)
-    for m in range(CELLS_PER_THREAD):
+    for m in range(lane_cells()):
         c = tiled_cell(block, lane, m)
         if c < p.shape[0]:
             x[c] = x[c] + alpha * wp.float64(p[c])
@@ -499,19 +513,11 @@ def cg_continue(
 
 
 @wp.func
-def linear_weight(fine: int, coarse: int) -> float:
-    """Per-axis cell-centred linear interpolation weight of coarse cell `coarse` at fine cell `fine`.
-
-    Fine cell i lies in coarse cell i // 2, at a quarter of a coarse cell towards its
-    neighbour on the side of i's parity: weight 3/4 on the parent, 1/4 on that neighbour.
-    """
-    parent = fine // 2
-    if coarse == parent:
-        return 0.75
-    side = 2 * (fine % 2) - 1
-    if coarse == parent + side:
+def restriction_weight(a: int) -> float:
+    """Per-axis weight of fine cell 2I - 1 + a (a = 0..3) in coarse cell I: 1/4, 3/4, 3/4, 1/4."""
+    if a == 0 or a == 3:
         return 0.25
-    return 0.0
+    return 0.75
 
 
 @wp.kernel
@@ -523,30 +529,24 @@ def restrict_full_weighting(
     """coarse = R fine, R = P^T / 8 (P the trilinear prolongation), on free coarse cells; 0 elsewhere.
 
     Along each axis coarse cell I gathers fine cells 2I-1, 2I, 2I+1, 2I+2 with weights
-    1/4, 3/4, 3/4, 1/4; the product of the three weights over 8 gives R. fine: float32
-    (nx, ny, nz), read (0 on non-free fine cells). coarse_cell: uint8 (cx, cy, cz), read.
-    coarse: float32 (cx, cy, cz), written. Launch dim = coarse shape.
+    1/4, 3/4, 3/4, 1/4; the product of the three weights over 8 gives R. A free coarse
+    cell is no wall, so all 64 fine cells are in range. fine: float32 (nx, ny, nz), read
+    (0 on non-free fine cells). coarse_cell: uint8 (cx, cy, cz), read. coarse: float32
+    (cx, cy, cz), written. Launch dim = coarse shape.
     """
     ci, cj, ck = wp.tid()
     if coarse_cell[ci, cj, ck] == wp.uint8(0):
         coarse[ci, cj, ck] = 0.0
         return
-    nx = fine.shape[0]
-    ny = fine.shape[1]
-    nz = fine.shape[2]
     acc = wp.float32(0.0)
     for a in range(4):
         fi = 2 * ci - 1 + a
-        if fi >= 0 and fi < nx:
-            wi = linear_weight(fi, ci)
-            for b in range(4):
-                fj = 2 * cj - 1 + b
-                if fj >= 0 and fj < ny:
-                    wij = wi * linear_weight(fj, cj)
-                    for c in range(4):
-                        fk = 2 * ck - 1 + c
-                        if fk >= 0 and fk < nz:
-                            acc += wij * linear_weight(fk, ck) * fine[fi, fj, fk]
+        wi = restriction_weight(a)
+        for b in range(4):
+            fj = 2 * cj - 1 + b
+            wij = wi * restriction_weight(b)
+            for c in range(4):
+                acc += wij * restriction_weight(c) * fine[fi, fj, 2 * ck - 1 + c]
     coarse[ci, cj, ck] = acc * 0.125
 
 
@@ -559,16 +559,14 @@ def prolong_add_trilinear(
     """fine += P coarse on free fine cells (P: cell-centred trilinear interpolation).
 
     Fine cell i interpolates coarse cells i // 2 (weight 3/4 per axis) and its neighbour
-    i // 2 + (2 (i % 2) - 1) (weight 1/4); out-of-range coarse cells count as 0.
-    coarse: float32 (cx, cy, cz), read (0 on non-free coarse cells). fine_cell: uint8
-    (nx, ny, nz), read. fine: float32 (nx, ny, nz), read and written. Launch dim = fine shape.
+    i // 2 + (2 (i % 2) - 1) (weight 1/4). A free fine cell is no wall, so both are in
+    range (coarse walls hold 0). coarse: float32 (cx, cy, cz), read (0 on non-free coarse
+    cells). fine_cell: uint8 (nx, ny, nz), read. fine: float32 (nx, ny, nz), read and
+    written. Launch dim = fine shape.
     """
     i, j, k = wp.tid()
     if fine_cell[i, j, k] == wp.uint8(0):
         return
-    cx = coarse.shape[0]
-    cy = coarse.shape[1]
-    cz = coarse.shape[2]
     pi = i // 2
     pj = j // 2
     pk = k // 2
@@ -579,13 +577,9 @@ def prolong_add_trilinear(
     for a in range(2):
         ci = pi + a * si
         wi = 0.75 - 0.5 * float(a)
-        if ci >= 0 and ci < cx:
-            for b in range(2):
-                cj = pj + b * sj
-                wij = wi * (0.75 - 0.5 * float(b))
-                if cj >= 0 and cj < cy:
-                    for c in range(2):
-                        ck = pk + c * sk
-                        if ck >= 0 and ck < cz:
-                            acc += wij * (0.75 - 0.5 * float(c)) * coarse[ci, cj, ck]
+        for b in range(2):
+            cj = pj + b * sj
+            wij = wi * (0.75 - 0.5 * float(b))
+            for c in range(2):
+                acc += wij * (0.75 - 0.5 * float(c)) * coarse[ci, cj, pk + c * sk]
     fine[i, j, k] = fine[i, j, k] + acc

@@ -160,7 +160,7 @@ class FieldSolver(abc.ABC):
     def _launch_tiled(self, kernel: Any, inputs: list[Any]) -> None:
         """A tiled reduction kernel over every cell (see `kernels.tiled_cell`), grids as flat views."""
         width = TILE_WIDTH if self._device.is_cuda else 1
-        blocks = -(-self._n // (width * kernels.CELLS_PER_THREAD))
+        blocks = -(-self._n // (width * kernels.cells_per_lane(width)))
         self._launch(kernel, [blocks, width], self._cells(inputs), block_dim=width)  # = wp.launch_tiled
 
     def _dot_into(self, a: wp.array, b: wp.array, out: wp.array) -> None:
