@@ -20,6 +20,8 @@ sim:
     scene: pick_place_clutter
     seed: 0
     episode_timeout_s: 20.0    # the plan takes 7.4 s unhindered, 10-13 s when the barrier slows or holds the arm
+  grasp_cover_epsilon_m: 0.01  # the held cube's samples at perception's 1 cm (r_E takes the largest cover);
+                               # perception fills the box with samples too (perception/held_exclusion.py)
   depth_rate_hz: 15.0         # 2 cameras x 320x240, software GL here; 30 Hz on a GPU box
   lidar_rate_hz: 10.0
 
@@ -29,7 +31,8 @@ policy:
     scripted:
       carry_height_m: 0.2    # TCP 0.22 m above the table: the held cube meets the scene's post
       leg_timeout_s: 5.0     # a knot not reached 5 s past its nominal time fails the plan (logged)
-      # replan_raise_m: 0.1  # opt-in: a carry held 1 s without progress is re-planned 0.1 m higher
+      replan_raise_m: 0.1    # a carry held 1 s without progress is re-planned 0.1 m higher: the barrier holds
+                             # the cube off the post it cannot pass at 0.2 m (seen now, not in the blind band)
   rate_hz: 10.0
 
 filter:
@@ -54,15 +57,23 @@ perception:
     resolution_m: 0.02       # 75^3 cells over the 1.5 m cube: the free space by the cube and bin is cells wide
     backend: warp
     device: cpu
-  # KNOWN VIOLATION (warned at startup, vlpsa/stack.self_filter_band_violation): perception drops
-  # returns within r_E = 2 cm cover + 2 cm = 4 cm of a robot sample (7 cm along camera rays), but
-  # the barrier keeps samples only poisson.core.epsilon_m = 2 cm from the map, so an obstacle 2-4 cm
-  # from the arm is invisible (seed 0: the ball grazes the hand at the bin). A consistent set
-  # (sim.grasp_cover_epsilon_m=0.01, perception.self_filter.samples.epsilon_m=0.01,
-  # perception.self_filter.camera_range_margin_m=0, perception.core.flying_pixel_jump_m=0,
-  # poisson.core.epsilon_m=0.03) fixes seed 0's contact but its 3 cm buffer stalls the place
-  # in the bin on seed 7; r_E cannot go below ~3 cm: the FR3 visual meshes the cameras see lie
-  # up to 1.6 cm outside the 1 cm cover of its collision meshes.
+    flying_pixel_jump_m: 0.0 # off (keeps all): the sim adds no flying pixels (no noise model), and it must not
+                             # exceed self_filter.camera_range_margin_m (0 below)
+  # The blind band (returns discarded about the robot) must lie inside the field's buffer
+  # (poisson.core.epsilon_m = 2 cm), else an obstacle between them is invisible while the barrier
+  # lets it near (vlpsa/stack.self_filter_band_violation warns). The cameras render the FR3's
+  # VISUAL meshes, whose points lie up to 2.3 cm from the 1 cm cover of its collision meshes
+  # (link6's buttons, link7, the hand), so perception covers both (visual_geometry): epsilon_E is
+  # then a cover radius, not a visual-to-collision gap, and the band is max(1 cm robot cover,
+  # 1 cm held-cube cover) + 1 cm + 0 = 2 cm. A released cube's box stays kept free (perception/targets.py).
+  self_filter:
+    visual_geometry: true    # visual + collision meshes: every rendered robot pixel is <= 8.3 mm from a sample
+    samples:
+      epsilon_m: 0.01        # epsilon_E: 1 cm proven cover (15k samples; the filter keeps its own 2 cm set)
+      dense_radius_m: 0.002  # the FPS dense set: 2 mm builds the visual covers in ~15 s (cached)
+    motion_margin_m: 0.01    # r_E = 2 cm: the held cube slips and tilts in the fingers (7 mm by 7.5 s), the
+                             # 100 Hz gripper state lags the fingers; no timing or calibration error in the sim
+    camera_range_margin_m: 0.0  # noise-free sim depth: no range error beyond the ball (reversed-Z float32)
   targets:
     pick_margin_m: 0.06      # the cleared box around the cube: room for the open fingers (8 cm)
     place_margin_m: 0.02     # the bin's floor, so the cube can be set down inside its walls

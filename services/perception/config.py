@@ -171,6 +171,11 @@ class SelfFilterConfig:
             drift, depth noise (the paper's 2 cm).
         camera_range_margin_m: extra semi-axis (m) of a camera's ellipsoid along the ray.
         samples: the robot surface samples (the safety filter's epsilon-cover).
+        visual_geometry: also cover the robot's visual meshes (what depth cameras
+            render; they reach up to ~2 cm outside the collision meshes), at the same
+            `samples` config (services/perception/visual_samples.py). Off: only the
+            collision cover, so a camera's returns from the visual parts outside it
+            are kept unless r_E reaches them.
         joint_history_s: how much joint-state history is kept (s).
         max_extrapolation_s: a frame stamped up to this long after the newest joint
             state uses that state; later ones wait for none and are rejected (stale).
@@ -181,6 +186,7 @@ class SelfFilterConfig:
     motion_margin_m: float = 0.02
     camera_range_margin_m: float = 0.03
     samples: SurfaceSamplesConfig = field(default_factory=SurfaceSamplesConfig)
+    visual_geometry: bool = False
     joint_history_s: float = 2.0
     max_extrapolation_s: float = 0.05
 

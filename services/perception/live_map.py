@@ -30,6 +30,7 @@ from services.perception.joint_history import JointStateHistory, StaleStampError
 from services.perception.occupancy import OccupancyMap
 from services.perception.sensor_frames import DepthFrame, LidarFrame
 from services.perception.targets import TargetBox, keep_free_mask, target_boxes
+from services.perception.visual_samples import self_filter_samples
 from vlpsa.kinematics import HAND_FRAME
 from vlpsa.types import TaskSpec
 
@@ -114,7 +115,7 @@ class LiveMap:
 
     Args:
         occupancy, self_filter, targets, held_object: the configs (defaults when None).
-        samples: the robot's surface samples; built from `self_filter.samples` when None.
+        samples: the robot's surface samples; `visual_samples.self_filter_samples(self_filter)` when None.
     """
 
     def __init__(
@@ -129,7 +130,7 @@ class LiveMap:
         self.self_filter = self_filter or SelfFilterConfig()
         self.targets_config = targets or TargetClearingConfig()
         self.held_config = held_object or HeldObjectConfig()
-        self.samples = samples or SurfaceSampleSet.from_config(self.self_filter.samples)
+        self.samples = samples or self_filter_samples(self.self_filter)
         sf = self.self_filter
         self.history = JointStateHistory(sf.joint_history_s, sf.max_extrapolation_s)
         self.totals: dict[str, SensorTotals] = {}

@@ -14,8 +14,11 @@ from services.perception.codec import (
     lidar_from_msg,
     occupancy_msg,
 )
+from services.perception.held_exclusion import filled_box
+from services.perception.joint_history import StaleStampError
 from services.perception.live_map import REJECT_MALFORMED, FrameReport, LiveMap
 from services.perception.sensor_frames import DepthFrame, LidarFrame
+from services.perception.targets import keep_free_mask, released_box
 from vlpsa.errors import DecodeError
 from vlpsa.runtime import topics
 from vlpsa.runtime.bus import Bus
@@ -86,6 +89,7 @@ class PerceptionService:
         self.node.subscribe(topics.lidar_scan("*"), self._on_lidar, trigger=True)
         self.node.every(1.0 / cfg.publish_rate_hz, self._publish)
         self._dirty = False
+        self._held: tuple[str, np.ndarray] | None = None
         self._max_invalid = cfg.max_invalid_fraction
 
     def _on_joint_state(self, msg: robot_pb2.JointState) -> None:
@@ -100,14 +104,40 @@ class PerceptionService:
     def _on_grasp(self, msg: filter_pb2.GraspEvent) -> None:
         grasp = grasp_from_msg(msg)
         if not grasp.grasped:
+            self._keep_released_free(grasp.stamp_s)
             self.live.release()
             return
         points = grasp.points
         if grasp.in_world:  # into the hand frame at the event's stamp
             T = self.live.hand_pose(self.live.history.at(grasp.stamp_s))
             points = (points - T[:3, 3]) @ T[:3, :3]
+        if grasp.cover_radius_m > 0.0:  # the box filled: a slip in the grasp stays excluded
+            points = filled_box(points, grasp.cover_radius_m)
         self.live.grasp(grasp.object_name, points, grasp.cover_radius_m)
-        log.info("perception: holding %s (%d samples)", grasp.object_name, len(points))
+        self._held = (grasp.object_name, points)
+        log.info("perception: holding %s (%d samples, box filled)", grasp.object_name, len(points))
+
+    def _keep_released_free(self, stamp_s: float) -> None:
+        """The released object's box, with the hand at the release, joins the kept-free targets."""
+        if self._held is None or not self.live.targets_config.enabled:
+            return
+        name, points = self._held
+        self._held = None
+        try:
+            q = self.live.history.at(stamp_s)
+        except StaleStampError:
+            log.warning(
+                "perception: no joint state at the release of %s (%.3f s); its box is not kept free",
+                name,
+                stamp_s,
+            )
+            return
+        box = released_box(name, points, self.live.hand_pose(q))
+        self.live.targets.append(box)
+        self.live.map.set_keep_free(keep_free_mask(self.live.targets, self.live.map.config))
+        log.info(
+            "perception: released %s; its box at %s is kept free", name, np.round(box.centre, 3).tolist()
+        )
 
     def _on_depth(self, msg: sensors_pb2.DepthImage) -> None:
         sensor = msg.image.frame_id.removesuffix("_optical") or "camera"

@@ -13,6 +13,13 @@ superset for rotated ones). The place box is the container's inner volume
 (from the task), grown by `place_margin_m`; only the cells whose centres lie
 inside it are kept free: the container's floor, where the object is set down,
 but not its walls, which the carried object must still avoid.
+
+A released object is a target too (`released_box`): at the release it sits
+between the opening fingers, and once out of the self-filter it would mark
+the cells at the hand. The bounding box of its grasp samples (its d-inflated
+box, in the hand frame), placed with the hand at the release, keeps every
+cell that touches it free for the rest of the task, as the pick box did
+before the grasp.
 """
 
 from __future__ import annotations
@@ -65,6 +72,28 @@ def target_boxes(task: TaskSpec, config: TargetClearingConfig) -> list[TargetBox
             touching=False,
         ),
     ]
+
+
+def released_box(name: str, samples_hand: np.ndarray, world_T_hand: np.ndarray) -> TargetBox:
+    """The bounding box of a released object's samples (M, 3) in the hand frame, placed in world.
+
+    Raises:
+        ValueError: samples not finite (M, 3) with M >= 1, or world_T_hand not a finite (4, 4).
+    """
+    points = np.asarray(samples_hand, dtype=float)
+    pose = np.asarray(world_T_hand, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0 or not np.all(np.isfinite(points)):
+        raise ValueError(f"released {name!r}: samples must be finite (M, 3), got shape {points.shape}")
+    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+        raise ValueError(f"released {name!r}: world_T_hand must be a finite (4, 4), got shape {pose.shape}")
+    low, high = points.min(axis=0), points.max(axis=0)
+    rotation = pose[:3, :3]
+    return TargetBox(
+        name=f"released: {name}",
+        centre=rotation @ (0.5 * (low + high)) + pose[:3, 3],
+        rotation=rotation.copy(),
+        half_extents=0.5 * (high - low),
+    )
 
 
 def _grown_box(

@@ -31,9 +31,10 @@ def unfiltered_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess
 
     port = free_port()
     ports = [f"bus.hub_listen=tcp/127.0.0.1:{port}", f"bus.connect=[tcp/127.0.0.1:{port}]"]
-    # 12 s of the 20 s episode: the post is hit at 4.46 s, the ball at 4.68 s; the rest is CI time
+    # 12 s of the 20 s episode (the default seed 0): the cube hits the post at 4.71 s, link6 the
+    # ball at 6.84 s; the rest is CI time
     overrides = [*ports, "sim.core.episode_timeout_s=12"]
-    return _demo(tmp_path_factory.mktemp("nofilter"), overrides, "--no-filter", "--seed", "7")
+    return _demo(tmp_path_factory.mktemp("nofilter"), overrides, "--no-filter")
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +43,7 @@ def filtered_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.C
 
     port = free_port()
     ports = [f"bus.hub_listen=tcp/127.0.0.1:{port}", f"bus.connect=[tcp/127.0.0.1:{port}]"]
-    return _demo(tmp_path_factory.mktemp("filter"), ports, "--seed", "7")
+    return _demo(tmp_path_factory.mktemp("filter"), ports)  # the default seed 0
 
 
 def test_filtered_demo_completes_the_task_without_contact(filtered_run) -> None:

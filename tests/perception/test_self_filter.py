@@ -179,19 +179,19 @@ def test_the_stack_flags_a_blind_band_wider_than_the_field_buffer() -> None:
     """With the barrier on, perception must not drop returns the barrier lets near the robot."""
     from vlpsa.stack import load_stack, self_filter_band_violation
 
-    shipped = load_stack("deploy/sim.yaml")  # known violation: 4 cm r_E (+3 cm along rays), 2 cm buffer
-    problem = self_filter_band_violation(shipped)
-    assert problem is not None and "0.0700 m" in problem and "poisson.core.epsilon_m = 0.0200 m" in problem
-    consistent = [
-        "sim.grasp_cover_epsilon_m=0.01",
-        "perception.self_filter.samples.epsilon_m=0.01",
-        "perception.self_filter.camera_range_margin_m=0.0",
-        "poisson.core.epsilon_m=0.03",
+    # shipped: 1 cm covers (visual + collision, held cube) + 1 cm margin + 0 along rays = the 2 cm buffer
+    assert self_filter_band_violation(load_stack("deploy/sim.yaml")) is None
+    old = [  # the earlier shipped set: 2 cm cover + 2 cm + 3 cm along the rays
+        "sim.grasp_cover_epsilon_m=0.02",
+        "perception.self_filter.samples.epsilon_m=0.02",
+        "perception.self_filter.motion_margin_m=0.02",
+        "perception.self_filter.camera_range_margin_m=0.03",
     ]
-    assert self_filter_band_violation(load_stack("deploy/sim.yaml", consistent)) is None
-    held = self_filter_band_violation(
-        load_stack("deploy/sim.yaml", [*consistent, "sim.grasp_cover_epsilon_m=0.02"])
-    )
-    assert held is not None and "0.0400 m" in held  # the held cube's 2 cm cover + 2 cm
+    problem = self_filter_band_violation(load_stack("deploy/sim.yaml", old))
+    assert problem is not None and "0.0700 m" in problem and "poisson.core.epsilon_m = 0.0200 m" in problem
+    held = self_filter_band_violation(load_stack("deploy/sim.yaml", ["sim.grasp_cover_epsilon_m=0.02"]))
+    assert held is not None and "0.0300 m" in held  # the held cube's 2 cm cover + 1 cm
+    buffer = self_filter_band_violation(load_stack("deploy/sim.yaml", ["poisson.core.epsilon_m=0.015"]))
+    assert buffer is not None and "0.0200 m" in buffer
     off = ["filter.core.barriers_enabled=false", "filter.core.barrier.enabled=false"]
-    assert self_filter_band_violation(load_stack("deploy/sim.yaml", off)) is None
+    assert self_filter_band_violation(load_stack("deploy/sim.yaml", [*old, *off])) is None
