@@ -48,6 +48,23 @@ def _base_transform(base_pose: np.ndarray | Pose | None) -> tuple[np.ndarray, np
     return rotation.copy(), matrix[:3, 3].copy()
 
 
+def spatial_in_world(jac_base: np.ndarray, base: np.ndarray) -> np.ndarray:
+    """A spatial Jacobian [v0; w] (6, n) in the base frame (pinocchio's `data.J`), expressed in world.
+
+    base: (4, 4) world pose of the base. The world origin is the base point
+    -rb^T tb, so v0_world = rb v0_base + tb x w_world.
+    """
+    rb, tb = base[:3, :3], base[:3, 3]
+    spatial = np.empty_like(jac_base)
+    w = rb @ jac_base[3:]
+    spatial[3:] = w
+    spatial[:3] = rb @ jac_base[:3]
+    spatial[0] += tb[1] * w[2] - tb[2] * w[1]
+    spatial[1] += tb[2] * w[0] - tb[0] * w[2]
+    spatial[2] += tb[0] * w[1] - tb[1] * w[0]
+    return spatial
+
+
 class FR3Kinematics:
     """Frame poses and Jacobians of the FR3 arm in world.
 
@@ -169,20 +186,10 @@ class FR3Kinematics:
         base = poses[0] = self._base_matrix
         for joint, placement in enumerate(self._joint_placements, start=1):
             poses[joint] = placement.homogeneous
-        jac = self._data.J  # base frame, [v of the point at the base origin; w]
         if self._base_is_identity:
-            return poses, jac.copy()
+            return poses, self._data.J.copy()
         poses[1:] = base @ poses[1:]
-        spatial = np.empty((6, fr3.N_JOINTS))
-        rb, tb = base[:3, :3], base[:3, 3]
-        w = rb @ jac[3:]
-        spatial[3:] = w
-        # the world origin is the base point -rb^T tb: v0_world = rb v0_base + tb x w
-        spatial[:3] = rb @ jac[:3]
-        spatial[0] += tb[1] * w[2] - tb[2] * w[1]
-        spatial[1] += tb[2] * w[0] - tb[0] * w[2]
-        spatial[2] += tb[0] * w[1] - tb[1] * w[0]
-        return poses, spatial
+        return poses, spatial_in_world(self._data.J, base)
 
     def tcp_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Position (3,) m and rotation (3, 3) of `fr3_hand_tcp` in world."""

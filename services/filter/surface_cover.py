@@ -211,7 +211,7 @@ def _cache_key(geometries: dict[str, LinkGeometry], config: SurfaceSamplesConfig
     return digest.hexdigest()
 
 
-def _load_cache(path: Path, key: str, names: list[str]) -> dict[str, LinkCover] | None:
+def _load_cache(path: Path, key: str, names: list[str], what: str) -> dict[str, LinkCover] | None:
     if not path.is_file():
         return None
     try:
@@ -228,8 +228,33 @@ def _load_cache(path: Path, key: str, names: list[str]) -> dict[str, LinkCover] 
                 for name in names
             }
     except (OSError, KeyError, ValueError) as error:
-        log.warning("surface samples cache %s unreadable (%s); rebuilding", path, error)
+        log.warning("%s cache %s unreadable (%s); rebuilding", what, path, error)
         return None
+
+
+def cached_covers(
+    geometries: dict[str, LinkGeometry], config: SurfaceSamplesConfig, path: Path, key: str, what: str
+) -> tuple[dict[str, LinkCover], bool]:
+    """The covers of `geometries` from the .npz at `path` when its key is `key`, else built and written there.
+
+    Returns the covers (in `geometries`' order) and whether they came from the cache.
+    """
+    cached = _load_cache(path, key, list(geometries), what)
+    if cached is not None:
+        return cached, True
+    start = time.perf_counter()
+    covers = {name: cover_link(g, config) for name, g in geometries.items()}
+    log.info("built %s (eps %.3f m) in %.2f s", what, config.epsilon_m, time.perf_counter() - start)
+    arrays: dict[str, np.ndarray] = {"key": np.array(key)}
+    for name, cover in covers.items():
+        arrays[f"points/{name}"] = cover.points
+        arrays[f"cover/{name}"] = np.array(cover.cover_radius_m)
+        arrays[f"dense/{name}"] = np.array(cover.dense_count)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, **arrays)
+    tmp.replace(path)
+    return covers, False
 
 
 def build_link_covers(
@@ -242,19 +267,4 @@ def build_link_covers(
     geometries = load_collision_geometry(urdf if urdf is not None else fr3.urdf_path())
     key = _cache_key(geometries, config)
     path = config.resolved_cache_dir() / f"surface_samples_{key[:24]}.npz"
-    cached = _load_cache(path, key, list(geometries))
-    if cached is not None:
-        return cached, True
-    start = time.perf_counter()
-    covers = {name: cover_link(g, config) for name, g in geometries.items()}
-    log.info("built surface samples (eps %.3f m) in %.2f s", config.epsilon_m, time.perf_counter() - start)
-    arrays: dict[str, np.ndarray] = {"key": np.array(key)}
-    for name, cover in covers.items():
-        arrays[f"points/{name}"] = cover.points
-        arrays[f"cover/{name}"] = np.array(cover.cover_radius_m)
-        arrays[f"dense/{name}"] = np.array(cover.dense_count)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, **arrays)
-    tmp.replace(path)
-    return covers, False
+    return cached_covers(geometries, config, path, key, "surface samples")

@@ -24,7 +24,7 @@ from services.filter.config import SurfaceSamplesConfig
 from services.filter.point_jacobians import ChainPointJacobians
 from services.filter.surface_cover import LinkCover, build_link_covers, epsilon_cover_of_box
 from vlpsa import fr3
-from vlpsa.kinematics import HAND_FRAME, FR3Kinematics
+from vlpsa.kinematics import HAND_FRAME, FR3Kinematics, spatial_in_world
 
 __all__ = ["LinkCover", "SurfaceSampleSet", "epsilon_cover_of_box"]
 
@@ -189,19 +189,9 @@ class SurfaceSampleSet:
             poses[joint] = self._data.oMi[joint].homogeneous
         if not self._base_is_identity:
             poses[1:] = self._base_pose @ poses[1:]
-        jac = self._data.J  # base frame, [v of the point at the base origin; w]
         if self._base_is_identity:
-            return poses, jac.copy()
-        spatial = np.empty((6, fr3.N_JOINTS))
-        rb, tb = self._base_pose[:3, :3], self._base_pose[:3, 3]
-        w = rb @ jac[3:]
-        spatial[3:] = w
-        # the world origin is the base point -rb^T tb: v0_world = rb v0_base + tb x w
-        spatial[:3] = rb @ jac[:3]
-        spatial[0] += tb[1] * w[2] - tb[2] * w[1]
-        spatial[1] += tb[2] * w[0] - tb[0] * w[2]
-        spatial[2] += tb[0] * w[1] - tb[1] * w[0]
-        return poses, spatial
+            return poses, self._data.J.copy()
+        return poses, spatial_in_world(self._data.J, self._base_pose)
 
     def motion(self, q: np.ndarray) -> ChainPointJacobians:
         """Sample positions (N, 3) m and Jacobians at q (7,) rad (numpy; see `joint_frames`)."""

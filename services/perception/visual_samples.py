@@ -23,22 +23,18 @@ config.
 from __future__ import annotations
 
 import hashlib
-import logging
-import time
 from pathlib import Path
 
 import numpy as np
 
 from services.filter.collision_geometry import LinkGeometry, load_collision_geometry
 from services.filter.config import SurfaceSamplesConfig
-from services.filter.surface_cover import LinkCover, build_link_covers, cover_link
+from services.filter.surface_cover import LinkCover, build_link_covers, cached_covers
 from services.filter.surface_samples import SurfaceSampleSet
 from services.perception.config import SelfFilterConfig
 from vlpsa import fr3
 from vlpsa.errors import ConfigError
 from vlpsa.kinematics import FR3Kinematics
-
-log = logging.getLogger(__name__)
 
 VISUAL_GROUP = 2  # franky-sim's class "visual": group 2, what MuJoCo's renderer draws by default
 # MJCF body -> URDF link (= pinocchio frame) where the names differ.
@@ -107,34 +103,7 @@ def build_visual_covers(
     geometries = load_visual_geometry(mjcf)
     key = _cache_key(geometries, config)
     path = config.resolved_cache_dir() / f"visual_samples_{key[:24]}.npz"
-    if path.is_file():
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                if str(data["key"]) == key:
-                    return {
-                        name: LinkCover(
-                            link=name,
-                            points=data[f"points/{name}"],
-                            cover_radius_m=float(data[f"cover/{name}"]),
-                            dense_count=int(data[f"dense/{name}"]),
-                        )
-                        for name in geometries
-                    }, True
-        except (OSError, KeyError, ValueError) as error:
-            log.warning("visual samples cache %s unreadable (%s); rebuilding", path, error)
-    start = time.perf_counter()
-    covers = {name: cover_link(g, config) for name, g in geometries.items()}
-    log.info("built visual samples (eps %.3f m) in %.2f s", config.epsilon_m, time.perf_counter() - start)
-    arrays: dict[str, np.ndarray] = {"key": np.array(key)}
-    for name, cover in covers.items():
-        arrays[f"points/{name}"] = cover.points
-        arrays[f"cover/{name}"] = np.array(cover.cover_radius_m)
-        arrays[f"dense/{name}"] = np.array(cover.dense_count)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, **arrays)
-    tmp.replace(path)
-    return covers, False
+    return cached_covers(geometries, config, path, key, "visual samples")
 
 
 def join_covers(first: dict[str, LinkCover], second: dict[str, LinkCover]) -> dict[str, LinkCover]:
