@@ -75,7 +75,52 @@ def _import_without_pinocchio() -> None:
         sys.modules["pinocchio"] = types.ModuleType("pinocchio")  # only its name is needed to import
 
 
-def _run(path: Path, device: str, updates: int, warmup: int, profile: Path | None = None) -> None:
+def _backend(config: Any, variant: str) -> Any:
+    """The Warp backend of a variant: "" (the device's default) or e.g. "images=host,culling=off,tps=1"."""
+    from services.perception.backends.warp_backend import WarpBackend
+
+    options: dict[str, Any] = {}
+    for item in filter(None, variant.split(",")):
+        key, _, value = item.partition("=")
+        if key == "images":
+            options["device_images"] = value == "device"
+        elif key == "culling":
+            options["culling"] = value == "on"
+        elif key == "tps":
+            options["threads_per_sample"] = int(value)
+        else:
+            raise SystemExit(f"variant {variant!r}: unknown option {key!r} (images=, culling=, tps=)")
+    return WarpBackend(config, **options)
+
+
+def _integrate_all(grid: Any, frames: list[Any], exclusion: Any, k: int) -> None:
+    for n, frame in enumerate(frames):
+        frame = dataclasses.replace(frame, stamp_s=0.05 * k)
+        if n < len(frames) - 1:
+            grid.integrate_depth(frame, exclusion)
+        else:
+            grid.integrate_lidar(frame, exclusion)
+
+
+def _kernel_times(grid: Any, frames: list[Any], exclusion: Any, k: int) -> None:
+    """One update under Warp's CUDA activity timer: time per kernel and copy."""
+    import warp as wp
+
+    wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+    _integrate_all(grid, frames, exclusion, k)
+    results = wp.timing_end()
+    table: dict[str, list[float]] = {}
+    for r in results:
+        table.setdefault(r.name or "?", []).append(r.elapsed)
+    total = sum(sum(v) for v in table.values())
+    print(f"  device activity of one update: {total:.3f} ms")
+    for name, times in sorted(table.items(), key=lambda kv: -sum(kv[1]))[:14]:
+        print(f"    {name[:48]:<48} {len(times):3d} x  {sum(times):8.3f} ms")
+
+
+def _run(
+    path: Path, device: str, updates: int, warmup: int, profile: Path | None = None, variant: str = ""
+) -> None:
     _import_without_pinocchio()
     import warp as wp
 
@@ -84,7 +129,7 @@ def _run(path: Path, device: str, updates: int, warmup: int, profile: Path | Non
     wp.config.quiet = True
     state: dict[str, Any] = pickle.loads(path.read_bytes())
     config = dataclasses.replace(state["config"], backend="warp", device=device)
-    grid = OccupancyMap(config)
+    grid = OccupancyMap(config, backend=_backend(config, variant))
     grid.set_keep_free(state["keep_free"])
     frames = [*state["depth"], state["lidar"]]
     names = [f.sensor for f in frames]
@@ -111,8 +156,8 @@ def _run(path: Path, device: str, updates: int, warmup: int, profile: Path | Non
         profiler.disable()
         profiler.dump_stats(profile)
     print(
-        f"perception update on {wp.get_device(device)}: grid {grid.shape}, {updates} updates after {warmup}"
-        + (f" (under cProfile: {profile})" if profile is not None else "")
+        f"perception update on {wp.get_device(device)} ({variant or 'default'}): grid {grid.shape}, "
+        f"{updates} updates after {warmup}" + (f" (under cProfile: {profile})" if profile is not None else "")
     )
     for name in [*names, "total"]:
         t = np.asarray(totals if name == "total" else per[name])
@@ -121,23 +166,24 @@ def _run(path: Path, device: str, updates: int, warmup: int, profile: Path | Non
     occupied = int((grid.log_odds > 0).sum())
     print(f"  occupied cells with log-odds > 0: {occupied}")
     if device != "cpu":
-        _compare_with_cpu(state, config, frames, updates=3)
+        _kernel_times(grid, frames, state["exclusion"], warmup + updates)
+        _compare_with_cpu(state, config, frames, updates=3, variant=variant)
 
 
-def _compare_with_cpu(state: dict[str, Any], config: Any, frames: list[Any], updates: int) -> None:
+def _compare_with_cpu(
+    state: dict[str, Any], config: Any, frames: list[Any], updates: int, variant: str
+) -> None:
     """The same frames into a fresh map on `config.device` and on the CPU: cells whose occupancy differs."""
     from services.perception.occupancy import OccupancyMap
 
-    maps = [OccupancyMap(config), OccupancyMap(dataclasses.replace(config, device="cpu"))]
+    maps = [
+        OccupancyMap(config, backend=_backend(config, variant)),
+        OccupancyMap(dataclasses.replace(config, device="cpu")),
+    ]
     for grid in maps:
         grid.set_keep_free(state["keep_free"])
         for k in range(updates):
-            for n, frame in enumerate(frames):
-                frame = dataclasses.replace(frame, stamp_s=0.05 * k)
-                if n < len(frames) - 1:
-                    grid.integrate_depth(frame, state["exclusion"])
-                else:
-                    grid.integrate_lidar(frame, state["exclusion"])
+            _integrate_all(grid, frames, state["exclusion"], k)
     device_map, cpu_map = maps
     differ = int((device_map.occupied() != cpu_map.occupied()).sum())
     gap = float(np.abs(device_map.log_odds - cpu_map.log_odds).max())
@@ -162,11 +208,18 @@ def main() -> int:
     run.add_argument("--updates", type=int, default=20)
     run.add_argument("--warmup", type=int, default=3)
     run.add_argument("--profile", type=Path, help="write cProfile stats of the timed updates here")
+    run.add_argument(
+        "--variant",
+        action="append",
+        default=None,
+        help="backend options, e.g. images=host,tps=1 (the GPU path before device images); repeatable",
+    )
     args = parser.parse_args()
     if args.cmd == "save":
         _save(args.path, args.width, args.height, args.beams, args.azimuths)
     else:
-        _run(args.path, args.device, args.updates, args.warmup, args.profile)
+        for variant in args.variant or [""]:
+            _run(args.path, args.device, args.updates, args.warmup, args.profile, variant)
     return 0
 
 

@@ -9,7 +9,7 @@ import numpy as np
 from services.perception.backends import Exclusion, GridBackend, ScanStats, make_backend
 from services.perception.config import OccupancyConfig
 from services.perception.grid_cells import cell_centres, hit_cells
-from services.perception.sensor_frames import DepthFrame, LidarFrame, drop_flying_pixels
+from services.perception.sensor_frames import DepthFrame, LidarFrame
 from vlpsa.types import GridLevel
 
 logger = logging.getLogger(__name__)
@@ -93,9 +93,9 @@ class OccupancyMap:
     def integrate_depth(self, frame: DepthFrame, exclusion: Exclusion | None = None) -> ScanStats:
         """Hits from the image's valid, non-excluded pixels; misses where it sees through.
 
-        Flying pixels (`sensor_frames.flying_pixels`, config.flying_pixel_jump_m) count as invalid.
+        Flying pixels (`sensor_frames.flying_pixels`, config.flying_pixel_jump_m) count as invalid
+        (the backend drops them: on a GPU, on the device).
         """
-        frame = drop_flying_pixels(frame, self._config.flying_pixel_jump_m)
         stats = self._backend.integrate_depth(frame, exclusion)
         self._after(frame.sensor, frame.stamp_s, stats)
         return stats

@@ -76,7 +76,8 @@ class GridBackend(ABC):
 
     `integrate_*` apply one frame (hits, then the miss update of cleared cells
     that took no hit, then the clamp) and return its counts; they never raise
-    for bad values in the frame (those are counted). `read` and `write` move
+    for bad values in the frame (those are counted). `integrate_depth` first
+    drops the image's flying pixels (config.flying_pixel_jump_m). `read` and `write` move
     the whole state between the backend and the host (numpy arrays).
     """
 

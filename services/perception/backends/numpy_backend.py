@@ -9,7 +9,7 @@ from services.perception.config import OccupancyConfig
 from services.perception.grid_cells import cell_centres, hit_cells
 from services.perception.projection import return_points, sees_through
 from services.perception.self_filter import camera_exclusion, lidar_exclusion, silhouette_rim
-from services.perception.sensor_frames import DepthFrame, LidarFrame
+from services.perception.sensor_frames import DepthFrame, LidarFrame, drop_flying_pixels
 
 
 def return_counts(values: np.ndarray, max_range_m: float) -> dict[str, int]:
@@ -41,6 +41,7 @@ class NumpyBackend(GridBackend):
         return self._centres
 
     def integrate_depth(self, frame: DepthFrame, exclusion: Exclusion | None) -> ScanStats:
+        frame = drop_flying_pixels(frame, self.config.flying_pixel_jump_m)
         excluded = None
         if exclusion is not None and len(exclusion.samples_world):
             excluded = camera_exclusion(

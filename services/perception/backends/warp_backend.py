@@ -31,12 +31,13 @@ from services.perception.backends.block_culling import (
 )
 from services.perception.config import OccupancyConfig
 from services.perception.kernels.culling import BLOCK_SKIP, CullFrame, TileTables, classify_blocks
+from services.perception.kernels.depth_image import prepare_depth, tile_bounds
 from services.perception.kernels.grid import BLOCK_CELLS, BLOCK_EDGE, N_STATS, DeviceGrid
 from services.perception.kernels.projection import Lidar, Pinhole, Rigid, SeeThrough
 from services.perception.kernels.self_filter import exclude_returns, mark_silhouette_rim
 from services.perception.kernels.update import apply_hits, mark_hits, update_blocks, update_cells
 from services.perception.projection import inverse_transform
-from services.perception.sensor_frames import DepthFrame, LidarFrame, LidarLayout
+from services.perception.sensor_frames import DepthFrame, LidarFrame, LidarLayout, drop_flying_pixels
 
 _STAT_NAMES = (
     "invalid",
@@ -122,13 +123,37 @@ class WarpBackend(GridBackend):
     writes, counters of their own): the grid is the same.
     """
 
-    def __init__(self, config: OccupancyConfig, *, culling: bool | None = None, cpu_threads: int = 2) -> None:
-        """culling: None culls on the CPU only (on a GPU the whole-grid update is not host-bound)."""
+    def __init__(
+        self,
+        config: OccupancyConfig,
+        *,
+        culling: bool | None = None,
+        cpu_threads: int = 2,
+        threads_per_sample: int | None = None,
+        device_images: bool | None = None,
+    ) -> None:
+        """culling: None culls on the CPU only (on a GPU the whole-grid update is not host-bound).
+
+        threads_per_sample: threads that share one sample's exclusion window; None: 1 on the CPU,
+        32 on a GPU. device_images: a depth image's flying pixels, clearing image and tile bounds
+        computed on the device (kernels/depth_image.py) rather than on the host; None: on a GPU
+        without culling (the culled update plans on the host, which needs them there).
+        """
         super().__init__(config)
         wp.config.quiet = True  # no banner, no per-module load lines
         wp.init()
         self.device = wp.get_device(config.device)
         self.culling = self.device.is_cpu if culling is None else culling
+        if device_images is None:
+            device_images = not self.device.is_cpu and not self.culling
+        if device_images and self.culling:
+            raise ValueError("device_images needs the whole-grid update (culling=False)")
+        self._device_images = bool(device_images)
+        if threads_per_sample is None:
+            threads_per_sample = 1 if self.device.is_cpu else 32
+        if threads_per_sample < 1:
+            raise ValueError(f"threads_per_sample must be >= 1, got {threads_per_sample}")
+        self._threads_per_sample = int(threads_per_sample)
         # Warp runs a CPU launch's threads one after another: fewer, longer threads cost less there.
         self._cells_per_thread = BLOCK_CELLS if self.device.is_cpu else 1
         self._grid = _device_grid(config, self.device)
@@ -150,12 +175,15 @@ class WarpBackend(GridBackend):
         }
         self._all_coarse = self._array(np.arange(len(self._blocks.coarse.centre), dtype=np.int32), wp.int32)
         self._scratch: dict[tuple[int, int], tuple[wp.array, wp.array, wp.array]] = {}
+        self._depth_scratch: dict[tuple[int, int], tuple[wp.array, wp.array, wp.array]] = {}
 
     def _array(self, values: np.ndarray, dtype: object) -> wp.array:
         return wp.array(np.ascontiguousarray(values), dtype=dtype, device=self.device)
 
-    def _buffers(self, returns: np.ndarray) -> tuple[wp.array, wp.array, wp.array]:
-        """(returns, excluded, cells) device images of this shape, reused from frame to frame."""
+    def _buffers(self, returns: np.ndarray, upload: bool = True) -> tuple[wp.array, wp.array, wp.array]:
+        """(returns, excluded, cells) device images of this shape, reused from frame to frame.
+
+        upload: False leaves the device's returns image to the caller (`_prepare_depth`)."""
         shape = returns.shape
         if shape not in self._scratch:
             self._scratch[shape] = (
@@ -164,12 +192,32 @@ class WarpBackend(GridBackend):
                 wp.empty(shape, dtype=wp.int32, device=self.device),
             )
         device_returns, excluded, cells = self._scratch[shape]
-        if self.device.is_cpu:  # the frame's own image, no copy (the frame outlives the launches)
+        if not upload:
+            pass
+        elif self.device.is_cpu:  # the frame's own image, no copy (the frame outlives the launches)
             device_returns = self._host_array(np.asarray(returns, dtype=np.float32), wp.float32)
         else:
             device_returns.assign(np.ascontiguousarray(returns, dtype=np.float32))
         excluded.zero_()
         return device_returns, excluded, cells
+
+    def _prepare_depth(self, frame: DepthFrame, returns: wp.array) -> tuple[wp.array, wp.array]:
+        """The depth image uploaded raw and prepared on the device: `returns` (flying pixels NaN)
+        written; (clearing image, tile bounds (2, th, tw)) returned, device arrays reused per shape."""
+        shape = frame.depth.shape
+        if shape not in self._depth_scratch:
+            tiles = (-(-shape[0] // TILE), -(-shape[1] // TILE))
+            self._depth_scratch[shape] = (
+                wp.empty(shape, dtype=wp.float32, device=self.device),
+                wp.empty(shape, dtype=wp.float32, device=self.device),
+                wp.empty((2, *tiles), dtype=wp.float32, device=self.device),
+            )
+        raw, clearing, bounds = self._depth_scratch[shape]
+        raw.assign(np.ascontiguousarray(frame.depth, dtype=np.float32))
+        jump = float(self.config.flying_pixel_jump_m)
+        self._launch(prepare_depth, shape, raw, jump, float(frame.max_range_m), returns, clearing)
+        self._launch(tile_bounds, bounds.shape[1:], clearing, TILE, bounds)
+        return clearing, bounds
 
     def _lidar(self, layout: LidarLayout) -> Lidar:
         """The layout as a Lidar struct (its beam directions uploaded once per layout)."""
@@ -195,6 +243,8 @@ class WarpBackend(GridBackend):
         wp.launch(kernel, dim=dim, inputs=list(inputs), device=self.device)
 
     def integrate_depth(self, frame: DepthFrame, exclusion: Exclusion | None) -> ScanStats:
+        if not self._device_images:
+            frame = drop_flying_pixels(frame, self.config.flying_pixel_jump_m)
         return self._integrate(frame, frame.world_T_camera, _pinhole(frame.K), exclusion)
 
     def integrate_lidar(self, frame: LidarFrame, exclusion: Exclusion | None) -> ScanStats:
@@ -213,15 +263,22 @@ class WarpBackend(GridBackend):
         exclusion: Exclusion | None,
     ) -> ScanStats:
         """The exclusion, the hits, then the cell update of one frame."""
-        returns, excluded, cells = self._buffers(frame.returns)
         max_range = float(frame.max_range_m)
+        clearing, tiles, depth_tiles = None, None, None
+        if self._device_images and isinstance(frame, DepthFrame):
+            returns, excluded, cells = self._buffers(frame.returns, upload=False)
+            clearing, depth_tiles = self._prepare_depth(frame, returns)
+        else:
+            returns, excluded, cells = self._buffers(frame.returns)
+            if isinstance(frame, DepthFrame):
+                tiles = frame_tiles(frame)
+                depth_tiles = self._host_array(np.stack([tiles.low, tiles.high]), wp.float32)
         to_sensor = _rigid(*inverse_transform(world_T_sensor))
         grid, side_grid = self._grid, self._side_grid
         grid.stats.zero_()
         if side_grid is not None:
             side_grid.stats.zero_()
-        tiles = frame_tiles(frame) if isinstance(frame, DepthFrame) else None
-        exclude = self._exclusion_chunks(frame, exclusion, tiles, to_sensor, sensor, returns, excluded)
+        exclude = self._exclusion_chunks(frame, exclusion, depth_tiles, to_sensor, sensor, returns, excluded)
         plan = None
         if self.culling and self._pool is not None:
             plan = self._pool.submit(self._plan_then_exclude, frame, tiles, exclude)
@@ -243,8 +300,9 @@ class WarpBackend(GridBackend):
             lambda g, r0, n: self._launch(mark_hits, (n, parts), *hits, g, cells, r0, per_thread), rows
         )
         if not self.culling:
-            clearing = update_clearing(frame, self._clearing_test)
-            update = (self._array(clearing, wp.float32), sensor, to_sensor, self._test, grid)
+            if clearing is None:
+                clearing = self._array(update_clearing(frame, self._clearing_test), wp.float32)
+            update = (clearing, sensor, to_sensor, self._test, grid)
             self._launch(update_cells, grid.log_odds.size, *update)
             return self._stats(returns.size, grid)
         origins, modes, squares = planned if planned is not None else self._plan(frame, tiles)
@@ -289,7 +347,7 @@ class WarpBackend(GridBackend):
         self,
         frame: DepthFrame | LidarFrame,
         exclusion: Exclusion | None,
-        tiles: TileBounds | None,
+        depth_tiles: wp.array | None,
         to_sensor: Rigid,
         sensor: Pinhole | Lidar,
         returns: wp.array,
@@ -301,9 +359,8 @@ class WarpBackend(GridBackend):
         if samples is None or exclusion is None:
             return deque()
         radius, range_axis = float(exclusion.radius_m), float(exclusion.range_semi_axis_m)
-        if tiles is not None:
-            depth_tiles, tile = self._host_array(np.stack([tiles.low, tiles.high]), wp.float32), TILE
-        else:
+        tile = TILE
+        if depth_tiles is None:  # a LiDAR: no depth tiles
             depth_tiles, tile = wp.zeros((2, 1, 1), dtype=wp.float32, device=self.device), 1
         args = (
             to_sensor,
@@ -315,11 +372,12 @@ class WarpBackend(GridBackend):
             depth_tiles,
             tile,
             excluded,
+            self._threads_per_sample,
         )
-        n = len(samples)
+        n, parts = len(samples), self._threads_per_sample
         step = n if self._pool is None else max(1, -(-n // 12))
         return deque(
-            (exclude_returns, min(step, n - a), samples[a : min(a + step, n)], *args)
+            (exclude_returns, (min(step, n - a), parts), samples[a : min(a + step, n)], *args)
             for a in range(0, n, step)
         )
 

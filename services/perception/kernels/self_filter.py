@@ -53,6 +53,8 @@ def exclude_sample(
     tiles: wp.array3d(dtype=wp.float32),
     tile: int,
     excluded: wp.array2d(dtype=wp.uint8),
+    part: int,
+    parts: int,
 ):
     """Mark the valid returns inside the ellipsoid about s (semi-axes: radius across, range_axis along).
 
@@ -60,6 +62,8 @@ def exclude_sample(
     tiles: (2, ceil(H / tile), ceil(W / tile)) the least and the greatest valid depth (0 counts)
     of each tile x tile block of pixels, read: blocks no valid depth of which can lie in the
     ellipsoid's depth range are passed over. excluded: (H, W) uint8, written (1).
+    part, parts: this call takes the image rows r with r % parts == part (one sample's window shared
+    by `parts` threads).
     """
     if s[2] <= 1.0e-6:
         return
@@ -89,7 +93,9 @@ def exclude_sample(
         for tc in range(c0 // tile, c1 // tile + 1):
             if tiles[0, tr, tc] > farthest or tiles[1, tr, tc] < nearest:
                 continue
-            for r in range(wp.max(r0, tr * tile), wp.min(r1, tr * tile + tile - 1) + 1):
+            first = wp.max(r0, tr * tile)
+            first += (part - first % parts + parts) % parts
+            for r in range(first, wp.min(r1, tr * tile + tile - 1) + 1, parts):
                 for c in range(wp.max(c0, tc * tile), wp.min(c1, tc * tile + tile - 1) + 1):
                     d = returns[r, c]
                     if excluded[r, c] != wp.uint8(0) or wp.abs(d - s[2]) > depth_reach:
@@ -113,11 +119,14 @@ def exclude_sample(  # noqa: F811 (an overload)
     tiles: wp.array3d(dtype=wp.float32),
     tile: int,
     excluded: wp.array2d(dtype=wp.uint8),
+    part: int,
+    parts: int,
 ):
     """Mark the valid returns in the occlusion shadow of s (all of them when s is within radius).
 
     s: sample in the sensor frame (m). returns: (n_el, n_az) float32 raw ranges, read.
     range_axis, tiles, tile: unused (a camera's). excluded: (n_el, n_az) uint8, written (1).
+    part, parts: this call takes the elevation rows i with i % parts == part.
     """
     dist = wp.length(s)
     i0 = 0.0
@@ -135,7 +144,9 @@ def exclude_sample(  # noqa: F811 (an overload)
         nearest = dist - radius
         i0, i1 = elevation_span(el, half, sensor)
         k0, k1 = azimuth_span(el, azimuth(s), half, sensor)
-    for i in range(int(i0), int(i1) + 1):
+    first = int(i0)
+    first += (part - first % parts + parts) % parts
+    for i in range(first, int(i1) + 1, parts):
         for kk in range(int(k0), int(k1) + 1):
             k = wrap_index(kk, sensor.n_az)
             d = returns[i, k]
@@ -156,16 +167,20 @@ def exclude_returns(
     tiles: wp.array3d(dtype=wp.float32),
     tile: int,
     excluded: wp.array2d(dtype=wp.uint8),
+    parts: int,
 ):
     """Mark the valid returns each sample explains (`exclude_sample` of the sensor).
 
-    Launch dim = N samples. samples: (N,) vec3 world, read. to_sensor: world -> sensor frame.
-    returns: raw depth or ranges, read. sensor: Pinhole or Lidar. radius: r_E (m).
-    range_axis: a camera ellipsoid's semi-axis along the ray (m). tiles, tile: a camera's depth
-    range per tile (`exclude_sample`). excluded: uint8 like returns, written (1).
+    Launch dim = (N samples, parts): `parts` threads share each sample's rows (1 on the CPU, where a
+    launch's threads run one after another; more on a GPU, where one thread per sample leaves it
+    idle). samples: (N,) vec3 world, read. to_sensor: world -> sensor frame. returns: raw depth or
+    ranges, read. sensor: Pinhole or Lidar. radius: r_E (m). range_axis: a camera ellipsoid's
+    semi-axis along the ray (m). tiles, tile: a camera's depth range per tile (`exclude_sample`).
+    excluded: uint8 like returns, written (1). parts: threads per sample.
     """
-    s = apply_rigid(to_sensor, samples[wp.tid()])
-    exclude_sample(s, returns, max_range, sensor, radius, range_axis, tiles, tile, excluded)
+    i, part = wp.tid()
+    s = apply_rigid(to_sensor, samples[i])
+    exclude_sample(s, returns, max_range, sensor, radius, range_axis, tiles, tile, excluded, part, parts)
 
 
 for _sensor in (Pinhole, Lidar):
