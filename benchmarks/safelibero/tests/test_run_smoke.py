@@ -55,7 +55,7 @@ def test_two_episode_nominal_run_and_resume(tmp_path: Path) -> None:
 def test_unknown_arm_and_bad_episodes_are_rejected(tmp_path: Path) -> None:
     import pytest
 
-    with pytest.raises(ValueError, match="not implemented yet"):
-        run.run(run.work_units("object", "1", "I", "1"), arm="vlpsa", out=tmp_path / "x.jsonl")
+    with pytest.raises(ValueError, match=r"available: .*'vlpsa-ni'"):
+        run.run(run.work_units("object", "1", "I", "1"), arm="vlpsa-x", out=tmp_path / "x.jsonl")
     with pytest.raises(ValueError, match="--episodes"):
         run.work_units("object", "1", "I", "49-50")
