@@ -34,6 +34,7 @@ from typing import Any, Literal
 import numpy as np
 
 from services.robot_gateway.safe_stop import GatewayState, SafeStopSupervisor, SupervisorOutput, Transition
+from services.robot_gateway.watchdog import StateTimes
 from vlpsa import fr3
 from vlpsa.errors import ConfigError
 
@@ -45,7 +46,6 @@ DEFAULT_TORQUE_THRESHOLDS_NM = (20.0, 20.0, 18.0, 18.0, 16.0, 14.0, 12.0)
 DEFAULT_FORCE_THRESHOLDS_N = (20.0, 20.0, 20.0, 25.0, 25.0, 25.0)
 DEFAULT_JOINT_IMPEDANCE = (3000.0, 3000.0, 3000.0, 2500.0, 2500.0, 2000.0, 2000.0)
 STOP_REASON = "gateway stopping"  # the supervisor's stop reason when the loop is asked to stop
-_TICK_TIMES = 4096  # robot times of the last joint states, to date a command by its state_seq
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -288,7 +288,7 @@ class FrankaLoop:
         self._requests = (0, 0)
         self._error_wall_s = 0.0
         self._auto_attempts = 0
-        self._tick_times = np.full(_TICK_TIMES, -math.inf)
+        self._state_times = StateTimes()  # robot time of each recent joint state, by seq
         self._periods = _Ring(config.stats_ticks)
         self._compute = _Ring(config.stats_ticks)
         self._latency = _Ring(config.stats_ticks)
@@ -474,7 +474,7 @@ class FrankaLoop:
         """Feeds the newest inputs and this state to the supervisor."""
         t = state.time.to_sec()
         self.robot_time_s = t
-        self._tick_times[(self.tick + 1) % _TICK_TIMES] = t  # this state's seq is tick + 1
+        self._state_times.record(self.tick + 1, t)  # this state's seq is tick + 1
         seq, qd, state_seq, healthy, detail, resume, _ = self.mailbox.read()
         if seq != self._command_seq:
             self._command_seq, self._command_qd = seq, qd
@@ -527,11 +527,8 @@ class FrankaLoop:
 
     def _command_time(self, now_s: float, state_seq: int) -> float:
         """Robot time the command counts from (see `FrankaLoopConfig.command_age`)."""
-        if self.config.command_age == "arrival" or state_seq <= 0 or state_seq > self.tick + 1:
-            return now_s
-        if self.tick + 1 - state_seq >= _TICK_TIMES:
-            return -math.inf  # older than the table: stale for sure
-        return float(self._tick_times[state_seq % _TICK_TIMES])
+        issued = self._state_times.time_of(state_seq) if self.config.command_age != "arrival" else None
+        return now_s if issued is None else issued
 
     def _account(self, t0: float, robot_period_s: float) -> None:
         now = time.perf_counter()

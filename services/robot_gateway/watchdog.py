@@ -15,10 +15,12 @@ API (used by services/sim and services/robot_gateway/safe_stop.py):
         .config, .last_command_time_s, .fault_reason
     command_staleness(time_s, last_command_time_s, timeout_s) -> str   ("" when fresh)
     brake_step(qd, qdd_max, dt_s) -> qd moved towards 0 by qdd_max * dt_s
+    StateTimes(size=4096): record(seq, time_s), time_of(seq) -> time of joint state seq (None unknown)
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -156,3 +158,28 @@ def brake_step(qd: np.ndarray, qdd_max: np.ndarray, dt_s: float) -> np.ndarray:
     # Snap float residue of a last partial step to exactly zero.
     speed[speed <= 1e-9 * dv] = 0.0
     return np.sign(qd) * speed
+
+
+class StateTimes:
+    """The robot (or sim) time of the last `size` joint states by their seq: a command carries the
+    seq of the state it answers (`state_seq`), so its age is counted from that state's time."""
+
+    def __init__(self, size: int = 4096) -> None:
+        if size < 1:
+            raise ValueError(f"StateTimes: size must be >= 1, got {size}")
+        self._times = np.full(size, -math.inf)
+        self.latest = 0
+
+    def record(self, seq: int, time_s: float) -> None:
+        """State `seq` (consecutive from 1) was taken at time_s."""
+        self._times[seq % len(self._times)] = time_s
+        self.latest = max(self.latest, seq)
+
+    def time_of(self, seq: int) -> float | None:
+        """Time of state `seq`: None when unknown (<= 0 or not yet recorded), -inf when older than
+        the last `size` (stale for sure)."""
+        if seq <= 0 or seq > self.latest:
+            return None
+        if self.latest - seq >= len(self._times):
+            return -math.inf
+        return float(self._times[seq % len(self._times)])

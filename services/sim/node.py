@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 import threading
 import time
 from typing import TypeVar
@@ -20,6 +19,7 @@ from urllib.parse import parse_qs
 
 import numpy as np
 
+from services.robot_gateway.watchdog import StateTimes
 from services.sim import codec
 from services.sim.grasp_event import GraspEvent, GraspWatcher, release_event
 from services.sim.sensors import ColorFrame, DepthFrame, LidarScan
@@ -41,7 +41,6 @@ from vlpsa.v1 import episode_pb2, robot_pb2
 
 log = logging.getLogger(__name__)
 Event = episode_pb2.EpisodeEvent
-_STATE_TIMES = 4096  # joint states remembered, to date a command by the state it answers
 _Stamped = TypeVar("_Stamped", DepthFrame, ColorFrame, LidarScan, GraspEvent)
 
 
@@ -76,8 +75,7 @@ class SimService:
         self._stop_reason: str | None = None
         self._start_seed: int | None = None
         self._estop_engaged = False
-        self._state_times = np.full(_STATE_TIMES, np.nan)  # sim time of joint state seq (mod the size)
-        self._state_seq = 0
+        self._state_times = StateTimes()  # sim time of each recent joint state, by seq
         self.wall_stamps = self.master is None  # realtime: stamps on the wall clock, as the gateway's
         for action, handler in (("start", self._on_start_query), ("stop", self._on_stop_query)):
             bus.queryable(topics.episode_control_key(stack.robot, action), handler)
@@ -110,18 +108,13 @@ class SimService:
 
     def _state_time_s(self, state_seq: int) -> float | None:
         """Sim time of joint state `state_seq`; None when unknown (0, or not yet published)."""
-        if state_seq <= 0 or state_seq > self._state_seq:
-            return None
-        if self._state_seq - state_seq >= _STATE_TIMES:
-            return -math.inf
-        return float(self._state_times[state_seq % _STATE_TIMES])
+        return self._state_times.time_of(state_seq)
 
     def _publish_state(self) -> None:
         sim = self.sim
         msg = codec.joint_state(self._stamp(), sim.q, sim.qd, sim.tau)
         self.node.publish(topics.JOINT_STATE, msg)
-        self._state_seq = msg.header.seq
-        self._state_times[self._state_seq % _STATE_TIMES] = sim.time_s
+        self._state_times.record(msg.header.seq, sim.time_s)
 
     def _on_gripper(self, msg: robot_pb2.GripperCommand) -> None:
         if msg.mode == robot_pb2.GripperCommand.MODE_UNSPECIFIED:

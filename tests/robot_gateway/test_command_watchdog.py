@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
-from services.robot_gateway.watchdog import CommandWatchdog, WatchdogConfig, brake_step
+from services.robot_gateway.watchdog import CommandWatchdog, StateTimes, WatchdogConfig, brake_step
 from vlpsa import fr3
 
 DT = 0.001
@@ -86,3 +88,16 @@ def test_brake_step_and_config_validation() -> None:
         WatchdogConfig(timeout_s=0.0)
     with pytest.raises(ValueError, match="qdd_max"):
         WatchdogConfig(qdd_max=np.array([1.0, -1.0]))
+
+
+def test_state_times_date_a_command_by_the_state_it_answers() -> None:
+    times = StateTimes(size=8)
+    assert times.time_of(1) is None  # nothing recorded yet: unknown (counted from arrival)
+    for seq in range(1, 21):
+        times.record(seq, 0.001 * seq)
+    assert times.time_of(20) == pytest.approx(0.020)
+    assert times.time_of(13) == pytest.approx(0.013)  # the oldest the ring still holds
+    assert times.time_of(12) == -math.inf  # overwritten: older than the ring, stale for sure
+    assert times.time_of(0) is None and times.time_of(-3) is None and times.time_of(21) is None
+    with pytest.raises(ValueError, match="size"):
+        StateTimes(size=0)
