@@ -145,6 +145,7 @@ def run_soak(minutes: float, config: str | None, extra: list[str], sample_s: flo
         duration = time.monotonic() - t0
         service_counters = {name: _counters(bus, topics.admin_key(robot, name)) for name in ("filter", "sim")}
         counters = service_counters["filter"]
+        recorder = _counters(bus, topics.admin_key(robot, "recorder"))
     finally:
         measuring[0] = False
         if bus is not None:
@@ -169,6 +170,16 @@ def run_soak(minutes: float, config: str | None, extra: list[str], sample_s: flo
             if key.startswith("rejected/")
         },
         "episode_ends": dict(end_reasons.most_common()),
+        "recorder": {  # its backlog (messages waiting to be written) and the views it shed for it
+            name: recorder.get(key, 0)
+            for name, key in (
+                ("recorded", "recorded"),
+                ("backlog_messages", "inbox/messages"),
+                ("backlog_peak_messages", "inbox/peak_messages"),
+                ("backlog_peak_bytes", "inbox/peak_bytes"),
+                ("views_shed", "views_shed"),
+            )
+        },
         "processes": {
             name: asdict(process_report(s["t"], s["rss"], s["cpu"], hz))
             for name, s in sorted(samples.items())
@@ -200,6 +211,12 @@ def print_report(report: dict[str, Any]) -> None:
     print(f"  refused: {refusals}")
     ends = ", ".join(f"{k} x{n}" for k, n in report["episode_ends"].items()) or "none"
     print(f"  episodes ended: {ends}")
+    r = report["recorder"]
+    print(
+        f"  recorder: {r['recorded']} messages recorded, backlog at the end {r['backlog_messages']}, "
+        f"peak {r['backlog_peak_messages']} ({r['backlog_peak_bytes'] / 2**20:.1f} MiB), "
+        f"views shed for {r['views_shed']} messages"
+    )
     print(f"  {'service':<12} {'CPU %':>7} {'RSS MiB':>9} {'growth MiB/h':>13}")
     for name, p in report["processes"].items():
         print(

@@ -68,6 +68,9 @@ class RerunConfig:
 
     `executed_segment_points` bounds the size of each re-logged piece of the
     executed TCP path, so the cost per call stays constant over an episode.
+    `flush_tick_s`: the Rerun SDK's batching period when only the file is
+    written (fewer, larger chunks: the SDK's memory grows with the chunks it
+    has written to a file); None, or a live viewer, keeps Rerun's default.
     """
 
     enabled: bool = True
@@ -82,10 +85,14 @@ class RerunConfig:
     views: RerunViews = field(default_factory=RerunViews)
     spawn_viewer: bool = False  # start a Rerun viewer and stream to it live (needs a display)
     connect_url: str | None = None  # stream live to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy
+    flush_tick_s: float | None = 2.0
 
     def __post_init__(self) -> None:
         for name in ("robot_rate_hz", "scene_rate_hz", "action_chunk_rate_hz", "executed_rate_hz"):
             _check_rate("RerunConfig", name, getattr(self, name))
+        tick = self.flush_tick_s
+        if tick is not None and not (math.isfinite(tick) and tick > 0.0):
+            raise ConfigError(f"RerunConfig.flush_tick_s: must be a finite number > 0 or None, got {tick!r}")
         if self.robot_batch_ticks < 1:
             raise ConfigError(f"RerunConfig.robot_batch_ticks: must be >= 1, got {self.robot_batch_ticks!r}")
         if self.executed_segment_points < 2:
@@ -101,6 +108,11 @@ class RecorderConfig:
     `foxglove_views` also records (and serves live) Foxglove's well-known types
     derived from the sensor messages (services.recorder.foxglove_views): the depth
     and colour images a second time, as Foxglove's panels read them.
+
+    `shed_views_above_mb`: when the messages waiting to be written exceed this
+    (the recorder has fallen behind), it writes them to MCAP without their views
+    (Foxglove views, live server, Rerun) until the backlog is below half of it;
+    the messages themselves are never dropped (counted: `views_shed`).
     """
 
     output_dir: str = "recordings"
@@ -108,7 +120,13 @@ class RecorderConfig:
     rerun: RerunConfig = field(default_factory=RerunConfig)
     foxglove: FoxgloveServerConfig = field(default_factory=FoxgloveServerConfig)
     foxglove_views: bool = True
+    shed_views_above_mb: float = 32.0
 
     def __post_init__(self) -> None:
         if not self.output_dir:
             raise ConfigError("RecorderConfig.output_dir: must not be empty")
+        if not (math.isfinite(self.shed_views_above_mb) and self.shed_views_above_mb > 0):
+            raise ConfigError(
+                "RecorderConfig.shed_views_above_mb: must be a finite number > 0, "
+                f"got {self.shed_views_above_mb!r}"
+            )

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import logging
-import queue
 import threading
 import time
 from pathlib import Path
@@ -27,6 +26,7 @@ from google.protobuf.message import Message
 from services.filter.surface_samples import SurfaceSampleSet
 from services.recorder.foxglove_server import FoxgloveServer
 from services.recorder.foxglove_views import foxglove_views
+from services.recorder.inbox import Inbox
 from services.recorder.mcap_writer import McapRecorder
 from services.recorder.rerun_logger import RerunLogger
 from vlpsa import fr3
@@ -105,7 +105,7 @@ class RecorderService:
         self.foxglove = FoxgloveServer(self.cfg.foxglove) if self.cfg.foxglove.enabled else None
         barrier = stack.filter.core.barrier
         self.samples = SurfaceSampleSet.from_config(barrier.samples) if barrier.enabled else None
-        self.inbox: queue.SimpleQueue[Delivery] = queue.SimpleQueue()
+        self.inbox = Inbox(int(self.cfg.shed_views_above_mb * 2**20))
         self.seen: dict[tuple[str, str], int] = {}
         self.final: dict[tuple[str, str], int] | None = None
         self.last_ns = 0
@@ -114,6 +114,7 @@ class RecorderService:
         self._key_types = {key: t.type_name for key, t in self._keys.items()}
 
     def _handle(self, d: Delivery) -> None:
+        """One delivery: checked, written to MCAP, then shown (views and Rerun) unless shed."""
         type_name = d.encoding.partition(";")[2]
         cls = topics.message_class(type_name)
         if cls is None:
@@ -132,14 +133,20 @@ class RecorderService:
             return
         mark = (d.publisher, d.key)
         self.seen[mark] = max(self.seen.get(mark, 0), d.seq)
+        if self._keys.get(d.key) is topics.EPISODE_SUMMARY:
+            self.final = {(e.publisher, e.key): e.seq for e in msg.final_manifest}  # type: ignore[attr-defined]
         stamp_ns = message_stamp_ns(msg)
         if stamp_ns is not None and not 0 <= stamp_ns <= MAX_LOG_TIME_NS:
             self.node.counters["stamp_out_of_range"] += 1  # recorded at the last good data time
             stamp_ns = None
         self.last_ns = stamp_ns or self.last_ns
-        # Views and Rerun are best effort: a value they cannot show must not stop the recording.
-        finite = first_non_finite(msg) is None
-        if not finite:
+        # Views and Rerun are best effort: a value they cannot show must not stop the recording, and
+        # a recorder that has fallen behind writes the messages alone until it has caught up.
+        shed = self.inbox.shedding
+        finite = not shed and first_non_finite(msg) is None
+        if shed:
+            self.node.counters["views_shed"] += 1
+        elif not finite:
             self.node.counters["views_skipped/non_finite"] += 1
         views = self._views(d.key, msg) if finite and self.cfg.foxglove_views else []
         with self._lock:
@@ -152,6 +159,8 @@ class RecorderService:
                 self.node.counters["recorded"] += 1
             else:
                 self.node.counters["not_recording"] += 1
+        if shed:
+            return
         if self.foxglove is not None:
             self.foxglove.publish(d.key, type_name, d.payload, self.last_ns)
             for key, view in views:
@@ -203,8 +212,6 @@ class RecorderService:
                 self.rerun.log_action_chunk(stamp_to_s(msg.header.stamp), actions[:, :3])  # type: ignore[attr-defined]
         elif topic is topics.EPISODE_EVENT and msg.kind == episode_pb2.EpisodeEvent.KIND_COLLISION:  # type: ignore[attr-defined]
             self.rerun.log_collision(t, msg.detail)  # type: ignore[attr-defined]
-        elif topic is topics.EPISODE_SUMMARY:
-            self.final = {(e.publisher, e.key): e.seq for e in msg.final_manifest}  # type: ignore[attr-defined]
         elif topic in (topics.OCCUPANCY, topics.SAFETY_FIELD, topics.FILTER_DIAGNOSTICS, topics.GRASP_EVENT):
             self.rerun.log_message(msg)
         elif topic is topics.JOINT_STATE and self.samples is not None:
@@ -247,12 +254,17 @@ class RecorderService:
     def _complete(self) -> bool:
         return self.final is not None and all(self.seen.get(m, 0) >= s for m, s in self.final.items())
 
-    def _next(self, timeout_s: float) -> None:
-        try:
-            item = self.inbox.get(timeout=timeout_s)
-        except queue.Empty:
-            return
+    def _next(self, timeout_s: float) -> bool:
+        """Handles the next delivery (waiting up to timeout_s); False when none came."""
+        item = self.inbox.get(timeout_s)
+        if item is None:
+            return False
         self._handle(item)
+        counters = self.node.counters
+        counters["inbox/messages"], counters["inbox/bytes"] = len(self.inbox), self.inbox.bytes
+        counters["inbox/peak_messages"] = self.inbox.peak_messages
+        counters["inbox/peak_bytes"] = self.inbox.peak_bytes
+        return True
 
     def run(self) -> None:
         self.node.start()
@@ -262,11 +274,8 @@ class RecorderService:
         deadline = time.monotonic() + FLUSH_TIMEOUT_S
         while self.final is not None and not self._complete() and time.monotonic() < deadline:
             self._next(0.05)
-        while True:
-            try:
-                self._handle(self.inbox.get_nowait())
-            except queue.Empty:
-                break
+        while self._next(0.0):
+            pass
         if self.final is not None and not self._complete():
             log.error("recorder: closing with messages of the episode missing")
         with self._lock:

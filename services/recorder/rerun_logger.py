@@ -23,6 +23,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable, Mapping, Sequence
+from datetime import timedelta
 from pathlib import Path
 
 import numpy as np
@@ -216,7 +217,12 @@ class RerunLogger:
         self.path = Path(path_rrd)
         self.config = config
         self.views = views or RerunViews()
-        self._rec = rr.RecordingStream(config.application_id, default_enabled=config.enabled)
+        batching = {}
+        if config.flush_tick_s is not None and not (spawn or connect_url):
+            batching["batcher_config"] = rr.ChunkBatcherConfig(
+                flush_tick=timedelta(seconds=config.flush_tick_s)
+            )
+        self._rec = rr.RecordingStream(config.application_id, default_enabled=config.enabled, **batching)
         self._gates = {
             name: _RateGate(getattr(config, f"{name}_rate_hz"))
             for name in ("robot", "scene", "action_chunk", "executed")

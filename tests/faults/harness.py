@@ -231,8 +231,8 @@ def build_recorder(workdir: Path) -> ServiceUnderTest:
     )
 
     def step() -> None:
-        while not svc.inbox.empty():
-            svc._next(0.0)
+        while svc._next(0.0):
+            pass
         _drain(svc.node)()
 
     def quiesce() -> None:
