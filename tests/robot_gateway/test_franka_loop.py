@@ -231,15 +231,18 @@ def test_stale_commands_brake_within_the_limits_and_oversized_commands_never_rea
     moved = np.abs(np.diff(bounds, axis=0)).max(axis=1)
     slack = np.vstack([moved[:1], np.maximum(moved, np.vstack([moved[1:], moved[-1:]]))])
     # That holds cycle by cycle except for the 10 cycles after lost robot cycles (q_d jumps two or
-    # more periods while the command brakes one period at a time), as in the profile test above;
-    # every cycle stays within 5 mrad/s of its bound.
+    # more periods while the command brakes one period at a time), as in the profile test above:
+    # there a cycle may be outside by what the bound moved across the gap (how much depends on how
+    # many cycles the load cost, so the allowance is that jump, not a fixed figure).
     t_on = t[on]
     after_gap = np.zeros(len(t_on), dtype=bool)
+    allowed = slack.copy()
     for i in np.flatnonzero(np.diff(t_on) > 1.5e-3) + 1:
         after_gap[i : i + 10] = True
+        allowed[i : i + 10] = np.maximum(allowed[i : i + 10], slack[i])
     steady = ~after_gap[:, None]
     assert np.all((outside <= slack + 1e-5) | ~steady), float(np.max((outside - slack)[after_gap == 0]))
-    assert float(np.max(outside)) <= 5e-3
+    assert np.all(outside <= allowed + 1e-5), float(np.max(outside - allowed))
     assert float(np.max(received_mismatch(received, sent)[t >= 0.01])) <= 2e-6
     # (franky-sim sometimes applies a command one cycle late, so its own dq_d may hold one
     # value for two cycles and then move two steps; the steps are the loop's, checked here.)
