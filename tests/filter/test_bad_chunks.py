@@ -173,5 +173,6 @@ def test_the_node_reports_undecodable_chunks_and_keeps_the_good_one() -> None:
         msg.chunk_rejection
         == "undecodable chunk: action chunk: joint_velocity needs 8 values per action, got 7"
     )
-    assert msg.chunk_age_s == pytest.approx(0.2) and msg.chunk_inference_ms == 35.0
+    # wall-clock stamps (~1.8e9 s) hold a float64 difference to 2.4e-7 s, past approx's 2e-7
+    assert msg.chunk_age_s == pytest.approx(0.2, abs=1e-6) and msg.chunk_inference_ms == 35.0
     assert msg.chunk_blend_weight == 1.0
