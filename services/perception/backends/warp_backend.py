@@ -192,11 +192,9 @@ class WarpBackend(GridBackend):
                 wp.empty(shape, dtype=wp.int32, device=self.device),
             )
         device_returns, excluded, cells = self._scratch[shape]
-        if not upload:
-            pass
-        elif self.device.is_cpu:  # the frame's own image, no copy (the frame outlives the launches)
+        if upload and self.device.is_cpu:  # the frame's own image, no copy (it outlives the launches)
             device_returns = self._host_array(np.asarray(returns, dtype=np.float32), wp.float32)
-        else:
+        elif upload:
             device_returns.assign(np.ascontiguousarray(returns, dtype=np.float32))
         excluded.zero_()
         return device_returns, excluded, cells
