@@ -127,10 +127,11 @@ def camera_free(points_world: np.ndarray, frame: DepthFrame, test: SeeThroughTes
     z = p[:, 2]
     front = np.nonzero(z > _FLOAT(1e-6))[0]
     z = z[front]
-    u = fx * p[front, 0] / z + cx
-    v = fy * p[front, 1] / z + cy
-    c0, c1 = _span(u, _FLOAT(test.radius_m) * fx / z)
-    r0, r1 = _span(v, _FLOAT(test.radius_m) * fy / z)
+    inv_z = _FLOAT(1.0) / z  # one division a point, as the kernels do
+    u = fx * p[front, 0] * inv_z + cx
+    v = fy * p[front, 1] * inv_z + cy
+    c0, c1 = _span(u, _FLOAT(test.radius_m) * fx * inv_z)
+    r0, r1 = _span(v, _FLOAT(test.radius_m) * fy * inv_z)
     ok = (c0 >= 0) & (c1 <= w - 1) & (r0 >= 0) & (r1 <= h - 1)
     ok &= (c1 - c0 < test.max_px) & (r1 - r0 < test.max_px)
     idx = np.nonzero(ok)[0]
@@ -138,6 +139,15 @@ def camera_free(points_world: np.ndarray, frame: DepthFrame, test: SeeThroughTes
     lowest = table.query(*(a[idx].astype(np.intp) for a in (r0, r1, c0, c1)))
     out[front[idx]] = lowest > z[idx] + _FLOAT(test.margin_m)
     return out
+
+
+def asin_small(x: np.ndarray) -> np.ndarray:
+    """float32 asin(x), x in [-1, 1], by its series to x^5 where |x| < 0.05 (relative error < 1e-9),
+    as the kernels compute it (kernels/projection.asin_small): a footprint's half angles mostly are."""
+    x = np.asarray(x, dtype=_FLOAT)
+    x2 = x * x
+    series = x + x * x2 * (_FLOAT(1.0 / 6.0) + x2 * _FLOAT(3.0 / 40.0))
+    return np.where(np.abs(x) < _FLOAT(0.05), series, np.arcsin(x)).astype(_FLOAT)
 
 
 def lidar_angles(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -149,10 +159,15 @@ def lidar_angles(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def lidar_windows(
-    el: np.ndarray, az: np.ndarray, half_angle: np.ndarray, layout: LidarLayout
+    el: np.ndarray,
+    az: np.ndarray,
+    half_angle: np.ndarray,
+    layout: LidarLayout,
+    ratio: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Beam index spans (i0, i1, k0, k1), inclusive, of cones about (el, az) (P,) of half angle (P,).
 
+    ratio: sin(half_angle) / cos(el) where the caller has it without a sin or cos (`cone_ratio`).
     i is clipped to the layout (i0 > i1: no beam); k is not wrapped (k0 may be
     < 0, k1 >= n_azimuth) and spans all azimuths (0 .. n - 1) when the cone
     holds a pole or is wider than the sweep; k0 > k1: the cone falls between two azimuths.
@@ -162,14 +177,22 @@ def lidar_windows(
     i0 = np.maximum(np.ceil((el - half_angle - el0) / d_el), 0)
     i1 = np.minimum(np.floor((el + half_angle - el0) / d_el), layout.n_elevation - 1)
     polar = np.abs(el) + half_angle >= _FLOAT(0.5 * math.pi)
-    ratio = np.sin(half_angle) / np.maximum(np.cos(el), _FLOAT(1e-6))
-    w = np.arcsin(np.clip(ratio, 0.0, 1.0))
+    if ratio is None:
+        ratio = np.sin(half_angle) / np.maximum(np.cos(el), _FLOAT(1e-6))
+    w = asin_small(np.clip(ratio, 0.0, 1.0).astype(_FLOAT))
     k0 = np.ceil((az - w) / d_az)
     k1 = np.floor((az + w) / d_az)
     full = polar | (k1 - k0 + 1 >= layout.n_azimuth)
     k0 = np.where(full, 0, k0)
     k1 = np.where(full, layout.n_azimuth - 1, k1)
     return i0, i1, k0, k1
+
+
+def cone_ratio(p: np.ndarray, rng: np.ndarray, radius_m: float) -> np.ndarray:
+    """(P,) sin(half) / cos(el) of the cones of radius_m about sensor-frame points p (P, 3) at range rng:
+    radius / |p_xy| (half = asin(radius / rng), cos(el) = |p_xy| / rng), as the kernels compute it."""
+    rxy = np.sqrt(p[:, 0] * p[:, 0] + p[:, 1] * p[:, 1])
+    return _FLOAT(radius_m) / np.maximum(rxy, _FLOAT(1e-6) * rng)
 
 
 def lidar_free(points_world: np.ndarray, frame: LidarFrame, test: SeeThroughTest) -> np.ndarray:
@@ -179,9 +202,9 @@ def lidar_free(points_world: np.ndarray, frame: LidarFrame, test: SeeThroughTest
     out = np.zeros(len(p), dtype=bool)
     rng, el, az = lidar_angles(p)
     outside = np.nonzero(rng > _FLOAT(test.radius_m))[0]
-    rng, el, az = rng[outside], el[outside], az[outside]
-    half = np.arcsin(_FLOAT(test.radius_m) / rng)
-    i0, i1, k0, k1 = lidar_windows(el, az, half, layout)
+    p, rng, el, az = p[outside], rng[outside], el[outside], az[outside]
+    half = asin_small(_FLOAT(test.radius_m) / rng)
+    i0, i1, k0, k1 = lidar_windows(el, az, half, layout, cone_ratio(p, rng, test.radius_m))
     n_az = layout.n_azimuth
     cap = min(test.max_px, n_az)
     ok = (i0 <= i1) & (k0 <= k1) & (i1 - i0 < test.max_px) & (k1 - k0 < cap)

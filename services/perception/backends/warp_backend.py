@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections import deque
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -29,6 +29,7 @@ from services.perception.backends.block_culling import (
     square_minima,
     update_clearing,
 )
+from services.perception.backends.shared_work import Phase, even_chunks, run_phases
 from services.perception.config import OccupancyConfig
 from services.perception.kernels.culling import BLOCK_SKIP, CullFrame, TileTables, classify_blocks
 from services.perception.kernels.depth_image import prepare_depth, tile_bounds
@@ -50,6 +51,12 @@ _STAT_NAMES = (
     "hit_voxels",
     "cleared_voxels",
 )
+
+
+ROW_CHUNKS = 8
+"""With two threads, an image's row launches (rim, hits, apply) in this many chunks they share."""
+UPDATE_CHUNKS = 8
+"""... and the culled update's blocks in this many chunks of about equal work."""
 
 
 def _vec3(v: np.ndarray) -> wp.vec3:
@@ -240,6 +247,24 @@ class WarpBackend(GridBackend):
     def _launch(self, kernel: wp.Kernel, dim: int | tuple[int, ...], *inputs: object) -> None:
         wp.launch(kernel, dim=dim, inputs=list(inputs), device=self.device)
 
+    def _launch_for(self, launch: tuple[Any, ...], grid: DeviceGrid) -> None:
+        """A launch (kernel, dim, inputs...) that uses no grid, as a task of a phase."""
+        self._launch(*launch)
+
+    def _by_rows(
+        self,
+        kernel: wp.Kernel,
+        inputs: Callable[[DeviceGrid, int, int], tuple[Any, ...]],
+        columns: int,
+        first_row: int,
+        rows: int,
+        grid: DeviceGrid,
+    ) -> None:
+        """`kernel` over rows first_row .. first_row + rows - 1 of an image of `columns` columns, its
+        inputs(grid, first row, columns a thread): all the columns a thread on the CPU, one on a GPU."""
+        per_thread = columns if self.device.is_cpu else 1
+        self._launch(kernel, (rows, -(-columns // per_thread)), *inputs(grid, first_row, per_thread))
+
     def integrate_depth(self, frame: DepthFrame, exclusion: Exclusion | None) -> ScanStats:
         if not self._device_images:
             frame = drop_flying_pixels(frame, self.config.flying_pixel_jump_m)
@@ -276,70 +301,63 @@ class WarpBackend(GridBackend):
         grid.stats.zero_()
         if side_grid is not None:
             side_grid.stats.zero_()
-        exclude = self._exclusion_chunks(frame, exclusion, depth_tiles, to_sensor, sensor, returns, excluded)
-        plan = None
-        if self.culling and self._pool is not None:
-            plan = self._pool.submit(self._plan_then_exclude, frame, tiles, exclude)
-        while exclude:
-            self._launch(*exclude.popleft())
-        planned = plan.result() if plan is not None else None
-        rim = exclusion.camera_rim_px if exclusion is not None and isinstance(frame, DepthFrame) else 0
+        launches = self._exclusion_chunks(frame, exclusion, depth_tiles, to_sensor, sensor, returns, excluded)
+        phases: list[Phase[DeviceGrid]] = [Phase(partial(self._launch_for, a) for a in launches)]
         rows, columns = returns.shape
-        per_thread = columns if self.device.is_cpu else 1
-        parts = -(-columns // per_thread)
+        row_chunks = even_chunks(rows, ROW_CHUNKS if side_grid is not None else 1)
+
+        def by_rows(kernel: wp.Kernel, inputs: Callable[[DeviceGrid, int, int], tuple[Any, ...]]) -> Phase:
+            return Phase(partial(self._by_rows, kernel, inputs, columns, *chunk) for chunk in row_chunks)
+
+        rim = exclusion.camera_rim_px if exclusion is not None and isinstance(frame, DepthFrame) else 0
         if rim > 0 and len(exclusion.samples_world):
             marks = (returns, max_range, int(rim), excluded)
-            self._rows(
-                lambda g, r0, n: self._launch(mark_silhouette_rim, (n, parts), *marks, r0, per_thread), rows
-            )
+            phases.append(by_rows(mark_silhouette_rim, lambda g, *at: (*marks, *at)))
         to_world = _rigid(world_T_sensor[:3, :3], world_T_sensor[:3, 3])
         hits = (returns, excluded, sensor, max_range, to_world)
-        self._rows(
-            lambda g, r0, n: self._launch(mark_hits, (n, parts), *hits, g, cells, r0, per_thread), rows
-        )
+        phases.append(by_rows(mark_hits, lambda g, *at: (*hits, g, cells, *at)))
         if not self.culling:
+            run_phases(phases, grid)
             if clearing is None:
                 clearing = self._array(update_clearing(frame, self._clearing_test), wp.float32)
             update = (clearing, sensor, to_sensor, self._test, grid)
             self._launch(update_cells, grid.log_odds.size, *update)
             return self._stats(returns.size, grid)
-        origins, modes, squares = planned if planned is not None else self._plan(frame, tiles)
-        if len(origins):
-            table = self._host_array(squares, wp.float32)
-            update = (table, sensor, to_sensor, self._test)
-            chunks = _chunks(modes, 8 if side_grid is not None else 1)
-            self._share(lambda g, a, b: self._update(origins[a:b], modes[a:b], *update, g), chunks)
-        self._rows(lambda g, r0, n: self._launch(apply_hits, (n, parts), cells, r0, per_thread, g), rows)
+        update = Phase[DeviceGrid]()  # its tasks come from the plan
+        phases += [
+            update,
+            by_rows(apply_hits, lambda g, *at: (cells, *at, g)),
+        ]
+
+        def plan_then_join() -> None:
+            """Plan the culled update (filling its phase), then, as the second thread, share the phases."""
+            try:
+                origins, modes, squares = self._plan(frame, tiles)
+            except BaseException as err:
+                update.fail(err)
+                raise
+            if len(origins):
+                table = self._host_array(squares, wp.float32)
+                chunks = _chunks(modes, UPDATE_CHUNKS if side_grid is not None else 1)
+                listed = ((origins[a:b], modes[a:b], table, sensor, to_sensor, self._test) for a, b in chunks)
+                update.fill(partial(self._update, *inputs) for inputs in listed)
+            else:
+                update.fill([])
+            if side_grid is not None:
+                run_phases(phases, side_grid, from_front=False)
+
+        side = self._pool.submit(plan_then_join) if self._pool is not None else None
+        if side is None:
+            plan_then_join()
+        try:
+            run_phases(phases, grid)
+        except BaseException:
+            if side is not None:
+                wait([side])
+            raise
+        if side is not None:
+            side.result()
         return self._stats(returns.size, grid, side_grid)
-
-    def _rows(self, launch: Callable[[DeviceGrid, int, int], None], rows: int) -> None:
-        """launch(grid, first row, rows) over all rows: on the CPU with two threads, half each."""
-        if self._side_grid is None or rows < 2:
-            launch(self._grid, 0, rows)
-            return
-        half = rows // 2
-        side = self._pool.submit(launch, self._side_grid, half, rows - half)
-        launch(self._grid, 0, half)
-        side.result()
-
-    def _share(self, launch: Callable[[DeviceGrid, int, int], None], chunks: list[tuple[int, int]]) -> None:
-        """launch(grid, a, b) for each chunk (a, b): with two threads, each takes the next one left."""
-        work = deque(chunks)
-
-        def drain(grid: DeviceGrid, take: Callable[[], tuple[int, int]]) -> None:
-            while True:
-                try:
-                    a, b = take()
-                except IndexError:
-                    return
-                launch(grid, a, b)
-
-        if self._side_grid is None or len(work) < 2:
-            drain(self._grid, work.popleft)
-            return
-        side = self._pool.submit(drain, self._side_grid, work.pop)
-        drain(self._grid, work.popleft)
-        side.result()
 
     def _exclusion_chunks(
         self,
@@ -350,12 +368,12 @@ class WarpBackend(GridBackend):
         sensor: Pinhole | Lidar,
         returns: wp.array,
         excluded: wp.array,
-    ) -> deque[tuple[Any, ...]]:
+    ) -> list[tuple[Any, ...]]:
         """The exclusion's launches (kernel, dim, inputs...), a chunk of samples each: the threads
         share them."""
         samples = self._samples(exclusion)
         if samples is None or exclusion is None:
-            return deque()
+            return []
         radius, range_axis = float(exclusion.radius_m), float(exclusion.range_semi_axis_m)
         tile = TILE
         if depth_tiles is None:  # a LiDAR: no depth tiles
@@ -374,22 +392,10 @@ class WarpBackend(GridBackend):
         )
         n, parts = len(samples), self._threads_per_sample
         step = n if self._pool is None else max(1, -(-n // 12))
-        return deque(
+        return [
             (exclude_returns, (min(step, n - a), parts), samples[a : min(a + step, n)], *args)
             for a in range(0, n, step)
-        )
-
-    def _plan_then_exclude(
-        self, frame: DepthFrame | LidarFrame, tiles: TileBounds | None, exclude: deque[tuple[Any, ...]]
-    ) -> tuple[np.ndarray, ...]:
-        """`_plan`, then exclusion chunks from the back of `exclude` until none is left."""
-        planned = self._plan(frame, tiles)
-        while True:
-            try:
-                launch = exclude.pop()
-            except IndexError:
-                return planned
-            self._launch(*launch)
+        ]
 
     def _plan(self, frame: DepthFrame | LidarFrame, tiles: TileBounds | None) -> tuple[np.ndarray, ...]:
         """(origins, modes, square-minimum table) of the culled update of the frame."""

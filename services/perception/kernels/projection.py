@@ -10,6 +10,9 @@ import warp as wp
 
 HALF_PI = wp.constant(1.5707963267948966)
 TWO_PI = wp.constant(6.283185307179586)
+SMALL_ASIN = wp.constant(0.05)
+ASIN_C3 = wp.constant(1.0 / 6.0)
+ASIN_C5 = wp.constant(3.0 / 40.0)
 # Projected coordinates beyond this (pixels or beams) are outside any sensor.
 FAR_INDEX = wp.constant(1.0e6)
 
@@ -90,8 +93,24 @@ def footprint_hi(centre: float, half: float) -> float:
 
 @wp.func
 def wrap_index(k: int, n: int) -> int:
-    """k modulo n in [0, n)."""
+    """k modulo n in [0, n) (without an integer division for k in [-n, 2n), as a footprint's are)."""
+    if k >= 0 and k < n:
+        return k
+    if k < 0 and k >= -n:
+        return k + n
+    if k >= n and k < 2 * n:
+        return k - n
     return ((k % n) + n) % n
+
+
+@wp.func
+def asin_small(x: float) -> float:
+    """asin(x), x in [-1, 1], by its series to x^5 where |x| < SMALL_ASIN (relative error < 1e-9;
+    a footprint's half angles mostly are): projection.asin_small."""
+    if wp.abs(x) < SMALL_ASIN:
+        x2 = x * x
+        return x + x * x2 * (ASIN_C3 + x2 * ASIN_C5)
+    return wp.asin(x)
 
 
 @wp.func
@@ -120,7 +139,13 @@ def elevation_span(el: float, half: float, lidar: Lidar) -> tuple[float, float]:
 @wp.func
 def azimuth_span(el: float, az: float, half: float, lidar: Lidar) -> tuple[float, float]:
     """(k0, k1): azimuth indices of the cone, not wrapped; all of them when it holds a pole or the sweep."""
-    w = wp.asin(wp.clamp(wp.sin(half) / wp.max(wp.cos(el), 1.0e-6), 0.0, 1.0))
+    return azimuth_span_of(el, az, half, wp.sin(half) / wp.max(wp.cos(el), 1.0e-6), lidar)
+
+
+@wp.func
+def azimuth_span_of(el: float, az: float, half: float, ratio: float, lidar: Lidar) -> tuple[float, float]:
+    """`azimuth_span` given ratio = sin(half) / cos(el) (so that a point's span needs no sin or cos)."""
+    w = asin_small(wp.clamp(ratio, 0.0, 1.0))
     k0 = wp.ceil((az - w) / lidar.d_az)
     k1 = wp.floor((az + w) / lidar.d_az)
     if wp.abs(el) + half >= HALF_PI or k1 - k0 + 1.0 >= float(lidar.n_az):
@@ -172,18 +197,29 @@ def footprint(
 
     p: point in the optical frame (m).
     """
-    span = wp.vec4i(0)
     z = p[2]
     if z <= 1.0e-6:
-        return False, span, 0.0
-    u = sensor.fx * p[0] / z + sensor.cx
-    v = sensor.fy * p[1] / z + sensor.cy
+        return False, wp.vec4i(0), 0.0
+    inv_z = 1.0 / z
+    u = sensor.fx * p[0] * inv_z + sensor.cx
+    v = sensor.fy * p[1] * inv_z + sensor.cy
+    return pixel_footprint(u, v, z, inv_z, sensor, test, rows, columns)
+
+
+@wp.func
+def pixel_footprint(
+    u: float, v: float, z: float, inv_z: float, sensor: Pinhole, test: SeeThrough, rows: int, columns: int
+) -> tuple[bool, wp.vec4i, float]:
+    """`footprint` of the optical-frame point at depth z > 0 (inv_z = 1 / z) projected to pixel (u, v)."""
+    span = wp.vec4i(0)
     if wp.abs(u) > FAR_INDEX or wp.abs(v) > FAR_INDEX:
         return False, span, 0.0
-    c0 = footprint_lo(u, test.radius * sensor.fx / z)
-    c1 = footprint_hi(u, test.radius * sensor.fx / z)
-    r0 = footprint_lo(v, test.radius * sensor.fy / z)
-    r1 = footprint_hi(v, test.radius * sensor.fy / z)
+    half_u = test.radius * sensor.fx * inv_z
+    half_v = test.radius * sensor.fy * inv_z
+    c0 = footprint_lo(u, half_u)
+    c1 = footprint_hi(u, half_u)
+    r0 = footprint_lo(v, half_v)
+    r1 = footprint_hi(v, half_v)
     if c0 < 0.0 or r0 < 0.0 or c1 > float(columns - 1) or r1 > float(rows - 1):
         return False, span, 0.0
     if c1 - c0 >= float(test.max_px) or r1 - r0 >= float(test.max_px):
@@ -203,20 +239,23 @@ def footprint(  # noqa: F811 (an overload)
     rng = wp.length(p)
     if rng <= test.radius:
         return False, wp.vec4i(0), 0.0
-    return cone_footprint(rng, elevation(p, rng), azimuth(p), sensor, test)
+    return cone_footprint(p, rng, elevation(p, rng), azimuth(p), sensor, test)
 
 
 @wp.func
 def cone_footprint(
-    rng: float, el: float, az: float, sensor: Lidar, test: SeeThrough
+    p: wp.vec3, rng: float, el: float, az: float, sensor: Lidar, test: SeeThrough
 ) -> tuple[bool, wp.vec4i, float]:
-    """`footprint` of the point at range rng > radius, elevation el and azimuth az (rad)."""
+    """`footprint` of the point p at range rng > radius, elevation el and azimuth az (rad).
+
+    sin(half) / cos(el) is radius / |p_xy| (projection.cone_ratio), without a sin or cos."""
     span = wp.vec4i(0)
-    half = wp.asin(test.radius / rng)
+    half = asin_small(test.radius / rng)
     i0, i1 = elevation_span(el, half, sensor)
     if i0 > i1 or i1 - i0 >= float(test.max_px):
         return False, span, 0.0
-    k0, k1 = azimuth_span(el, az, half, sensor)
+    ratio = test.radius / wp.max(wp.sqrt(p[0] * p[0] + p[1] * p[1]), 1.0e-6 * rng)
+    k0, k1 = azimuth_span_of(el, az, half, ratio, sensor)
     if k0 > k1 or k1 - k0 >= float(wp.min(test.max_px, sensor.n_az)):
         return False, span, 0.0
     start = wrap_index(int(k0), sensor.n_az)
@@ -265,14 +304,17 @@ def sees_through_table(
     z = p[2]
     if z <= 1.0e-6:
         return False
-    r = wp.floor(sensor.fy * p[1] / z + sensor.cy + 0.5)
-    c = wp.floor(sensor.fx * p[0] / z + sensor.cx + 0.5)
+    inv_z = 1.0 / z
+    u = sensor.fx * p[0] * inv_z + sensor.cx
+    v = sensor.fy * p[1] * inv_z + sensor.cy
+    r = wp.floor(v + 0.5)
+    c = wp.floor(u + 0.5)
     inside = r >= 0.0 and c >= 0.0 and r <= float(table.shape[1] - 1) and c <= float(table.shape[2] - 1)
     if not inside:
         return False
     if table[0, int(r), int(c)] <= z + test.margin:
         return False
-    judged, span, limit = footprint(p, sensor, test, table.shape[1], table.shape[2])
+    judged, span, limit = pixel_footprint(u, v, z, inv_z, sensor, test, table.shape[1], table.shape[2])
     if not judged:
         return False
     return table_beyond(table, span[0], span[1], span[2], span[3], limit)
@@ -298,7 +340,7 @@ def sees_through_table(  # noqa: F811 (an overload)
             k = wrap_index(int(wp.floor(az / sensor.d_az + 0.5)), sensor.n_az)
             if table[0, int(i), k] <= rng + test.margin:
                 return False
-    judged, span, limit = cone_footprint(rng, el, az, sensor, test)
+    judged, span, limit = cone_footprint(p, rng, el, az, sensor, test)
     if not judged:
         return False
     return table_beyond(table, span[0], span[1], span[2], span[3], limit)
