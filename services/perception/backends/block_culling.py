@@ -204,22 +204,31 @@ class TileBounds:
         return self._query("max", r0, r1, c0, c1)
 
 
-def square_minima(image: np.ndarray, levels: int) -> np.ndarray:
+def square_minima(image: np.ndarray, levels: int, out: np.ndarray | None = None) -> np.ndarray:
     """(levels + 1, H, W) float32: [a, r, c] = min of image[r .. r + 2^a - 1, c .. c + 2^a - 1].
 
     Entries whose square leaves the image hold a smaller square's minimum (never read by the
-    footprint tests, whose squares lie inside their rectangles).
+    footprint tests, whose squares lie inside their rectangles). out: an array of that shape and
+    dtype to write (a caller's buffer reused from frame to frame), else a new one.
     """
     h, w = image.shape
-    out = np.empty((levels + 1, h, w), dtype=np.float32)
+    shape = (levels + 1, h, w)
+    if out is None or out.shape != shape or out.dtype != np.float32:
+        out = np.empty(shape, dtype=np.float32)
     out[0] = image
+    rows = np.empty((h, w), dtype=np.float32)  # one level's minima along the rows
     for a in range(1, levels + 1):
         half, prev, cur = 1 << (a - 1), out[a - 1], out[a]
-        cur[...] = prev
         if half < w:
-            np.minimum(prev[:, : w - half], prev[:, half:], out=cur[:, : w - half])
+            np.minimum(prev[:, : w - half], prev[:, half:], out=rows[:, : w - half])
+            rows[:, w - half :] = prev[:, w - half :]
+        else:
+            rows[...] = prev
         if half < h:
-            np.minimum(cur[: h - half], cur[half:].copy(), out=cur[: h - half])
+            np.minimum(rows[: h - half], rows[half:], out=cur[: h - half])
+            cur[h - half :] = rows[h - half :]
+        else:
+            cur[...] = rows
     return out
 
 

@@ -183,6 +183,7 @@ class WarpBackend(GridBackend):
         self._all_coarse = self._array(np.arange(len(self._blocks.coarse.centre), dtype=np.int32), wp.int32)
         self._scratch: dict[tuple[int, int], tuple[wp.array, wp.array, wp.array]] = {}
         self._depth_scratch: dict[tuple[int, int], tuple[wp.array, wp.array, wp.array]] = {}
+        self._squares: dict[tuple[int, int], np.ndarray] = {}  # square-minimum tables, one per image shape
 
     def _array(self, values: np.ndarray, dtype: object) -> wp.array:
         return wp.array(np.ascontiguousarray(values), dtype=dtype, device=self.device)
@@ -401,7 +402,9 @@ class WarpBackend(GridBackend):
         """(origins, modes, square-minimum table) of the culled update of the frame."""
         tiles = tiles if tiles is not None else frame_tiles(frame)
         origins, modes = self._frame_blocks(frame, tiles)
-        squares = square_minima(update_clearing(frame, self._clearing_test), SQUARE_LEVELS)
+        image = update_clearing(frame, self._clearing_test)
+        squares = square_minima(image, SQUARE_LEVELS, self._squares.get(image.shape))
+        self._squares[image.shape] = squares
         return origins, modes, squares
 
     def _cull_frame(self, frame: DepthFrame | LidarFrame) -> CullFrame:
