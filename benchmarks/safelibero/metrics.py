@@ -17,12 +17,36 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 WORKSPACE_HALF_WIDTH_M = 0.5
 COLLISION_L1_M = 1e-3
 Z95 = 1.959963984540054
+
+STALL_ASK_M = 0.01
+"""A filtered arm's step stalls when its nominal policy asked for at least this translation (m) ..."""
+STALL_MOVE_M = 0.001
+"""... and the tool moved less than this (m)."""
+STALL_FAILURE_STEPS = 20
+"""A failed episode without collision is a filter stall (not a timeout) after this many stalled
+steps (1 s at 20 Hz)."""
+STALL_KEYS = ("vlsa_stall_steps", "vlpsa_stall_steps")
+"""The results-row fields in which the filtered arms count their stalled steps."""
+
+
+def failure_category(row: Mapping[str, Any]) -> str:
+    """'success', 'success+collision', 'collision' (failed and collided), 'filter stall' (failed, no
+    collision, the filter held the tool STALL_FAILURE_STEPS steps or more) or 'timeout' (failed
+    otherwise); collisions by the official 1 mm rule."""
+    if row["success"]:
+        return "success+collision" if row["collision_disp"] else "success"
+    if row["collision_disp"]:
+        return "collision"
+    stalled = max((int(row.get(key) or 0) for key in STALL_KEYS), default=0)
+    return "filter stall" if stalled >= STALL_FAILURE_STEPS else "timeout"
+
 
 # Two-sided 97.5% Student-t quantiles for df 1..30; beyond that the normal quantile is within 1%.
 _T975 = (

@@ -11,14 +11,16 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from collections import Counter
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-from metrics import EpisodeOutcome, Estimate, summarize
+from metrics import EpisodeOutcome, Estimate, failure_category, summarize
 from tasks import MAX_STEPS, SUITES
 
 RULES: dict[str, str] = {"disp": "1 mm displacement (official)", "contact": "full-body contact"}
+FAILURE_COLUMNS = ("collision", "filter stall", "timeout", "success+collision")
 
 
 def load_rows(paths: Iterable[Path]) -> list[dict[str, Any]]:
@@ -51,17 +53,15 @@ def fmt(e: Estimate, method: str, digits: int = 1) -> str:
 
 
 def failure_counts(rows: Sequence[dict[str, Any]]) -> str:
-    """'collision-and-fail / clean fail (timeout) / success-with-collision' counts (official rule)."""
-    fail_coll = sum(not r["success"] and r["collision_disp"] for r in rows)
-    fail_clean = sum(not r["success"] and not r["collision_disp"] for r in rows)
-    succ_coll = sum(r["success"] and r["collision_disp"] for r in rows)
-    return f"{fail_coll} / {fail_clean} / {succ_coll}"
+    """'collision / filter stall / timeout / success+collision' episode counts (`failure_category`)."""
+    counts = Counter(failure_category(r) for r in rows)
+    return " / ".join(str(counts[k]) for k in FAILURE_COLUMNS)
 
 
 def suite_table(rows: Sequence[dict[str, Any]], method: str) -> list[str]:
     lines = [
         "| group | arm | n | SR | CAR | SSR | Steps | CAR contact | SSR contact"
-        " | fail+coll / fail clean / succ+coll |",
+        " | collision / filter stall / timeout / succ+coll |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     groups = [(s, [r for r in rows if r["suite"] == s]) for s in SUITES] + [("overall", list(rows))]
@@ -112,7 +112,10 @@ def render(rows: Sequence[dict[str, Any]], *, method: str = "normal", by_scenari
         f"Rates in %, 95% intervals: {interval}. SR success, CAR 100 - collision rate, SSR success",
         "without collision, Steps mean steps to success over successes. CAR/SSR use the official 1 mm",
         "displacement rule; 'contact' columns the full-body contact rule (robot or held object touches",
-        "the active obstacle). Failure counts use the official rule.",
+        "the active obstacle). Failure counts use the official rule: collision (failed and collided),",
+        "filter stall (failed without collision, the filter holding the tool for 1 s or more: the nominal",
+        "policy asked for >= 1 cm a step and the tool moved < 1 mm), timeout (any other failure),",
+        "succ+coll (succeeded but collided).",
         "",
         *suite_table(rows, method),
     ]

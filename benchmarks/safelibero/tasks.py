@@ -10,8 +10,16 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-DATA_ROOT = Path(os.environ.get("SAFELIBERO_DATA", "/work/shared/safelibero"))
-"""The shared data folder (bddl_files/, init_states/, assets/); override with $SAFELIBERO_DATA."""
+
+def _default_data_root() -> Path:
+    """shared/safelibero beside the repository (where a clone and CI keep it), else /work/shared's."""
+    beside = Path(__file__).resolve().parents[3] / "shared" / "safelibero"
+    return beside if beside.is_dir() else Path("/work/shared/safelibero")
+
+
+DATA_ROOT = Path(os.environ["SAFELIBERO_DATA"]) if os.environ.get("SAFELIBERO_DATA") else _default_data_root()
+"""The shared data folder (bddl_files/, init_states/, assets/): $SAFELIBERO_DATA, else
+shared/safelibero beside the repository."""
 
 SUITES: tuple[str, ...] = ("spatial", "object", "goal", "long")
 LEVELS: tuple[str, ...] = ("I", "II")

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 from env import obstacle_names
-from metrics import active_obstacle
+from metrics import STALL_ASK_M, STALL_MOVE_M, active_obstacle
 from scripted import POS_SCALE_M, ScriptedPlanner
 from vlsa import VlsaConfig, cbf_qp, ellipsoid_shape, min_volume_ellipsoid, separation_barrier
 
@@ -109,12 +109,16 @@ class VlsaArm:
     """Steps where no translation in the box met the constraint (the best effort was applied)."""
     min_h_m: float = float("inf")
     """Smallest barrier value (m, before the margin) seen at any step."""
+    stall_steps: int = 0
+    """Steps after one where the planner asked for >= STALL_ASK_M and the tool moved < STALL_MOVE_M."""
     obstacle: str = ""
     _sim: Any = None
     _body: int = -1
     _c_local: np.ndarray | None = None
     _q_local: np.ndarray | None = None
     _site: int = -1
+    _last_p: np.ndarray | None = None
+    _last_ask_m: float = 0.0
 
     @property
     def phase(self) -> str:
@@ -126,6 +130,7 @@ class VlsaArm:
             "vlsa_interventions": self.interventions,
             "vlsa_infeasible_steps": self.infeasible_steps,
             "vlsa_min_h_m": None if np.isinf(self.min_h_m) else round(self.min_h_m, 5),
+            "vlsa_stall_steps": self.stall_steps,
         }
 
     def reset(self, env: Any, obs: dict[str, Any]) -> None:
@@ -143,6 +148,7 @@ class VlsaArm:
         self._q_local = np.linalg.inv(a)
         self._site = sim.model.site_name2id(GRIP_SITE)
         self.interventions, self.infeasible_steps, self.min_h_m = 0, 0, float("inf")
+        self.stall_steps, self._last_p, self._last_ask_m = 0, None, 0.0
 
     def obstacle_ellipsoid(self) -> tuple[np.ndarray, np.ndarray]:
         """(centre, shape matrix Q) of the obstacle's ellipsoid in the world now."""
@@ -164,6 +170,9 @@ class VlsaArm:
         bar = separation_barrier(p, q_ee, c, q_obs)
         self.min_h_m = min(self.min_h_m, bar.h)
         u_nom = action[:3] * POS_SCALE_M
+        if self._last_p is not None and self._last_ask_m >= STALL_ASK_M:
+            self.stall_steps += int(np.linalg.norm(p - self._last_p) < STALL_MOVE_M)
+        self._last_p, self._last_ask_m = p.copy(), float(np.linalg.norm(u_nom))
         res = cbf_qp(u_nom, bar.grad, bar.h - self.cfg.margin_m, self.cfg.alpha, self.cfg.u_max_m)
         if np.linalg.norm(res.u - u_nom) > INTERVENTION_M:
             self.interventions += 1

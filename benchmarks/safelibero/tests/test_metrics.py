@@ -103,3 +103,16 @@ def test_summarize_counts_sr_car_ssr_and_steps_over_successes() -> None:
     assert s.ssr.value == pytest.approx(40.0)
     assert s.steps.value == pytest.approx(120.0)  # failures' 300 steps excluded
     assert s.steps.n == 3
+
+
+def test_failure_category_tells_stall_from_timeout() -> None:
+    from metrics import STALL_FAILURE_STEPS, failure_category
+
+    base = {"success": False, "collision_disp": False}
+    assert failure_category({**base, "success": True}) == "success"
+    assert failure_category({**base, "success": True, "collision_disp": True}) == "success+collision"
+    assert failure_category({**base, "collision_disp": True, "vlpsa_stall_steps": 99}) == "collision"
+    assert failure_category(base) == "timeout"  # the nominal arm counts no stalls
+    assert failure_category({**base, "vlsa_stall_steps": STALL_FAILURE_STEPS - 1}) == "timeout"
+    assert failure_category({**base, "vlsa_stall_steps": STALL_FAILURE_STEPS}) == "filter stall"
+    assert failure_category({**base, "vlpsa_stall_steps": None}) == "timeout"
