@@ -21,9 +21,12 @@ at 100 Hz, and the field is the project's dual-grid Poisson solve of an occupanc
   ticks per benchmark step; the gripper stays robosuite's (action[6]).
 - occupancy: the scene's collision geoms voxelised at 1 cm (vlpsa_panda.occupancy) over a box round
   the robot base, without the robot and the task's targets (the objects and fixtures the goal
-  predicates name, so also the held object); solved once at reset (static scene) by the project's
-  dual-grid multigrid on the warp CPU device: 2 cm buffer (= epsilon, the sample cover radius),
-  coarse level 3 cm over the box, fine level 1 cm over the benchmark's workspace.
+  predicates name, so also the held object), nor the cells of what a target rests on within
+  `TARGET_CLEARANCE_M` of its box (a finger's reach plus the buffer: a grasp puts the finger tips
+  next to the target's support); solved once at reset (static scene) by the project's dual-grid
+  multigrid on the warp CPU device: 2 cm buffer (= epsilon, the sample cover radius), coarse level
+  3 cm over the box, fine level 1 cm over the benchmark's workspace. The field is stamped at every
+  tick, so the filter runs without the stale margin (vlpsa_server.STALE_MARGIN_PER_S).
 - held object: `vlpsa` covers the grasped object's collision box, inflated by 1 cm, at epsilon
   (services/sim's rule) when both fingers touch it, and injects the samples at the first tick where
   all are clear of the occupancy (the paper's Proposition 1 assumes a clear box; one lifted off its
@@ -45,8 +48,8 @@ import mujoco
 import numpy as np
 from contacts import contact_groups
 from scipy.spatial.transform import Rotation
-from scripted import POS_SCALE_M, ROT_SCALE_RAD, ScriptedPlanner
-from vlpsa_panda import HAND_BODY, GridSpec, PandaModel, held_box, occupancy, panda_urdf
+from scripted import POS_SCALE_M, ROT_SCALE_RAD, ScriptedPlanner, body_tree_box
+from vlpsa_panda import HAND_BODY, GridSpec, PandaModel, held_box, occupancy, panda_urdf, support_roots
 from vlpsa_server import decode, encode, read_message, write_message
 from vlsa_arm import collision_points
 
@@ -66,6 +69,11 @@ GRID_HI = np.array([1.25, 0.85, 1.35])
 WORKSPACE_HALF_M = 0.5
 FINE_HEIGHT_M = 0.6
 RELEASE_DELAY_S = 0.2
+FINGER_REACH_M = 0.04
+"""Half the Panda's largest finger opening (0.08 m): a finger touching a target is this close to its box."""
+TARGET_CLEARANCE_M = FINGER_REACH_M + EPSILON_M + 0.5 * math.sqrt(3.0) * SPACING_M
+"""A target's supports are cleared within this of its box: beyond a finger's reach, the support's
+cells and their epsilon buffer (cells are marked within half a diagonal of a geom) stay out of it."""
 INTERVENTION_RAD_S = 1e-6
 STALL_ASK_M = 0.01
 STALL_MOVE_M = 0.001
@@ -121,15 +129,50 @@ def excluded_roots(env: Any) -> set[int]:
     return roots
 
 
+def target_clearing(env: Any, roots: set[int]) -> list[tuple[np.ndarray, np.ndarray, set[int]]]:
+    """Per target root body: its collision box grown by `TARGET_CLEARANCE_M` and what it rests on.
+
+    The targets' own geoms are left out of the occupancy (`excluded_roots`), but a grasp puts the
+    fingers next to the target down to its support: an object 3 cm tall is grasped with the finger
+    tips 5 mm above the table, inside the support's 2 cm buffer (h = 0), so the descent stalled. So
+    the support's cells near the target are not marked either; no other body's are (an obstacle
+    next to the target stays whole).
+    """
+    sim = env.env.sim
+    m, d = sim.model._model, sim.data._data
+    out = []
+    for root in sorted(roots):
+        try:
+            box = body_tree_box(sim, m.body(root).name)
+        except ValueError:  # no collision geoms: nothing to grasp or rest on
+            continue
+        supports = support_roots(m, d, root, float(box.lo[2])) - roots
+        if supports:
+            out.append((box.lo - TARGET_CLEARANCE_M, box.hi + TARGET_CLEARANCE_M, supports))
+    return out
+
+
+def scene_occupancy(env: Any, grid: GridSpec) -> np.ndarray:
+    """The scene's occupancy without the robot, the task's targets and their supports near them."""
+    sim = env.env.sim
+    roots = excluded_roots(env)
+    return occupancy(sim.model._model, sim.data._data, grid, roots, target_clearing(env, roots))
+
+
 def scene_grid(env: Any, base: np.ndarray) -> tuple[GridSpec, np.ndarray, np.ndarray]:
-    """The occupancy grid round the robot base and the fine window (lo, size) over the workspace."""
+    """The occupancy grid round the robot base and the fine window (lo, size) over the workspace.
+
+    The window starts 5 cm below the lowest object in the workspace and inside the grid (an unused
+    object parked under the table, as in the goal suite, would put it below the grid).
+    """
     grid = GridSpec.from_box(base + GRID_LO, base + GRID_HI, SPACING_M)
     inner = env.env
     d = inner.sim.data._data
+    positions = [d.xpos[inner.sim.model.body_name2id(o.root_body)] for o in inner.objects_dict.values()]
     zs = [
-        float(d.xpos[inner.sim.model.body_name2id(o.root_body)][2])
-        for o in inner.objects_dict.values()
-        if np.all(np.abs(d.xpos[inner.sim.model.body_name2id(o.root_body)][:2]) < WORKSPACE_HALF_M)
+        float(p[2])
+        for p in positions
+        if np.all(np.abs(p[:2]) < WORKSPACE_HALF_M) and base[2] + GRID_LO[2] <= p[2] <= base[2] + GRID_HI[2]
     ]
     z0 = (min(zs) if zs else float(base[2])) - 0.05
     lo = np.array([-WORKSPACE_HALF_M, -WORKSPACE_HALF_M, z0])
@@ -220,7 +263,7 @@ class VlpsaArm:
             cache_dir=str(CACHE / "samples"),
         )
         grid, fine_lo, fine_size = scene_grid(env, panda.base_pose[:3, 3])
-        occ = occupancy(m, d, grid, excluded_roots(env))
+        occ = scene_occupancy(env, grid)
         reply = client.request(
             "field",
             occupancy=encode(occ),

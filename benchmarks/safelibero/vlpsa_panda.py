@@ -11,9 +11,10 @@ Runs in the harness venv (numpy 1.26, mujoco 3.2.3); the filter itself runs in t
   written as binary STL. `fr3_hand` is the `gripper0_right_gripper` body (the hand mesh's frame),
   `fr3_hand_tcp` the `gripper0_grip_site` (robosuite's eef site). Fingers open along +/-y of the
   hand by width / 2 each (width = qpos(finger 1) - qpos(finger 2)).
-- `occupancy`: the scene's collision geoms voxelised on a regular grid, except the robot and the
-  bodies passed as excluded (task targets, held object). A cell is occupied when its centre lies
-  within `spacing * sqrt(3) / 2` of the geom (planes: below it), so every geom point is within that
+- `occupancy`: the scene's collision geoms voxelised on a regular grid, except the robot, the
+  bodies passed as excluded (task targets, held object) and, inside given boxes, given bodies (a
+  target's supports, `support_roots`, near it). A cell is occupied when its centre lies within
+  `spacing * sqrt(3) / 2` of the geom (planes: below it), so every geom point is within that
   distance of an occupied centre; the Poisson buffer (epsilon) comes on top of it.
 - `held_box`: the held object's collision-geom points as a box in the `fr3_hand` frame (centre pose,
   half extents) for grasp-triggered sample injection.
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -350,11 +352,18 @@ def _geom_world_box(model: Any, data: Any, g: int, r: float, grid: GridSpec) -> 
     return centre - ext, centre + ext
 
 
-def occupancy(model: Any, data: Any, grid: GridSpec, excluded_roots: set[int]) -> np.ndarray:
+def occupancy(
+    model: Any,
+    data: Any,
+    grid: GridSpec,
+    excluded_roots: set[int],
+    cleared: Sequence[tuple[np.ndarray, np.ndarray, set[int]]] = (),
+) -> np.ndarray:
     """(nx, ny, nz) bool: cells within spacing sqrt(3)/2 of a colliding geom of the scene.
 
     Robot geoms (bodies named robot0_ / gripper0_ / mount0_) and geoms whose root body is in
-    `excluded_roots` are left out.
+    `excluded_roots` are left out; so are the cells with centres in a `cleared` box (world lo, hi)
+    of the geoms whose root body is in that box's set (a target's supports, `support_roots`).
     """
     occ = np.zeros(grid.shape, dtype=bool)
     r = 0.5 * math.sqrt(3.0) * grid.spacing_m
@@ -375,8 +384,30 @@ def occupancy(model: Any, data: Any, grid: GridSpec, excluded_roots: set[int]) -
         rot = np.asarray(data.geom_xmat[g]).reshape(3, 3)
         local = (centres - data.geom_xpos[g]) @ rot
         sl = tuple(slice(int(a), int(b)) for a, b in zip(lo_idx, hi_idx, strict=True))
-        occ[sl] |= _inside(model, g, local, r, hulls)
+        inside = _inside(model, g, local, r, hulls)
+        for box_lo, box_hi, roots in cleared:
+            if int(body_root[body]) in roots:
+                inside &= ~np.all((centres >= box_lo) & (centres <= box_hi), axis=-1)
+        occ[sl] |= inside
     return occ
+
+
+def support_roots(model: Any, data: Any, root: int, bottom_z: float, tol_m: float = 0.01) -> set[int]:
+    """Root bodies the object with root body `root` rests on: those of geoms in contact with one of its
+    geoms at a point within `tol_m` above its bottom `bottom_z` (world z, m); robot bodies excluded."""
+    body_root = np.asarray(model.body_rootid)[np.asarray(model.geom_bodyid)]
+    out = set()
+    for c in data.contact[: data.ncon]:
+        g1, g2 = int(c.geom1), int(c.geom2)
+        for mine, other in ((g1, g2), (g2, g1)):
+            other_root = int(body_root[other])
+            if int(body_root[mine]) != root or other_root == root:
+                continue
+            if model.body(int(model.geom_bodyid[other])).name.startswith(ROBOT_PREFIXES):
+                continue
+            if float(c.pos[2]) <= bottom_z + tol_m:
+                out.add(other_root)
+    return out
 
 
 def held_box(

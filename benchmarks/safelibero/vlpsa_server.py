@@ -13,7 +13,8 @@ Requests (dict with "op"):
 - grasp: name, pose_in_hand, half_extents -> the box inflated by `GRASP_INFLATION_M`, covered by
   `epsilon_cover_of_box` at epsilon, added as held-object samples (services/sim's rule); release.
 - tick: t, q, qd, width, chunk (None or an EE_POSE_DELTA chunk) [, explain] -> SafetyFilter.step:
-  qd_cmd and the tick's diagnostics (with explain, the barrier rows tight at the command).
+  qd_cmd and the tick's diagnostics (with explain, the barrier rows tight at the command and the
+  terms of their right-hand sides, `binding_rows`).
 - query: points -> composed h there; samples: q -> sample points and groups (tests).
 """
 
@@ -31,6 +32,11 @@ import numpy as np
 
 GRASP_INFLATION_M = 0.01  # d of services.sim.config.SimConfig.grasp_inflation_m
 CONTROL_DT_S = 0.01  # 100 Hz filter ticks
+STALE_MARGIN_PER_S = 0.0
+"""The field is the scene's ground truth, static, and stamped at every tick (age 0): it never ages, so
+no stale margin applies. The default (0.0625 m^2/s) also puts -rate in every row's drift, whatever the
+age, which holds every sample at h >= rate / alpha = 0.0125 m^2 (about 5 cm above the 2 cm buffer at
+this field's 0.22-0.25 m slope): the hand stopped 7 cm above the grasp point."""
 
 
 def encode(a: np.ndarray) -> tuple[str, tuple[int, ...], bytes]:
@@ -62,7 +68,8 @@ def filter_config(epsilon_m: float, cache_dir: str) -> Any:
     from services.filter.config import BarrierConfig, FilterConfig, SurfaceSamplesConfig
 
     samples = SurfaceSamplesConfig(epsilon_m=epsilon_m, cache_dir=cache_dir)
-    return FilterConfig(control_dt_s=CONTROL_DT_S, barrier=BarrierConfig(enabled=True, samples=samples))
+    barrier = BarrierConfig(enabled=True, samples=samples, stale_margin_per_s=STALE_MARGIN_PER_S)
+    return FilterConfig(control_dt_s=CONTROL_DT_S, barrier=barrier)
 
 
 class FilterServer:
@@ -191,6 +198,7 @@ class FilterServer:
             )
             self._chunk = chunk
         t = float(req["t"])
+        qd_prev = self.filter._qd_last if self.filter._qd_last is not None else decode(req["qd"])
         injected = self.pending is not None and self._inject_if_clear(decode(req["q"]))
         out = self.filter.step(
             t, decode(req["q"]), decode(req["qd"]), getattr(self, "_chunk", None), t, float(req["width"])
@@ -207,7 +215,7 @@ class FilterServer:
             "min_h_groups": {k: float(v) for k, v in d.barrier_min_h_per_group.items()},
             "active": dict(d.active_blocks),
             "injected": injected,
-            "binding": binding_rows(self.barrier, out.qd_cmd) if req.get("explain") else [],
+            "binding": binding_rows(self.barrier, out.qd_cmd, qd_prev) if req.get("explain") else [],
             "pending": self.pending is not None,
         }
 
@@ -236,21 +244,62 @@ class FilterServer:
         }
 
 
-def binding_rows(barrier: Any, qd: np.ndarray) -> list[tuple[int, str, float, float]]:
-    """(level, sample group, rhs, |row|) of the barrier rows tight (within 1e-6) at the command qd."""
+def binding_rows(barrier: Any, qd: np.ndarray, qd_prev: np.ndarray) -> list[dict[str, Any]]:
+    """The barrier rows tight (within 1e-6) at the command qd, each with the terms of its right-hand side.
+
+    Per row (services.filter.barrier_kernels.row_rhs): level, sample group and index, world point,
+    composed h and the level's h_l, x = h + Delta_l = 2 h - h_l, s . qd_prev (`along`), the braking
+    margin b = max(-along, 0)^2 / (2 share sum |s_k| qdd_max_k), the rows' margin m (stale +
+    clearance), the stale rate r, rhs, and `drift` backed out of rhs = alpha (x - m - b) + drift - r
+    (exact unless a cap raised the rhs).
+    """
     rows = barrier.point_barrier.compute_qp_inequalities(None, CONTROL_DT_S)
     if rows is None:
         return []
+    from vlpsa import fr3
+
     _, n_points = barrier.point_barrier.shape
     samples = barrier.samples
+    config = barrier.config
+    scalars = barrier.row_scalars(CONTROL_DT_S)
+    sampled = barrier._rows_kernel._host_sampled  # the last update's points and level values
+    stale = barrier.last_update.stale_margin if barrier.last_update is not None else 0.0
     row_points = np.flatnonzero(samples.point_joint > 0)
     names, link = samples.group_names, samples.link_index
     tight = np.flatnonzero(rows.G[:, :7] @ qd - rows.h > -1e-6)
+    qdd_max = np.asarray(fr3.QDD_MAX, dtype=np.float64)
     out = []
     for r in tight:
-        level, n = divmod(int(r), n_points)
-        group = names[link[row_points[n]]]
-        out.append((level, group, float(rows.h[r]), float(np.linalg.norm(rows.G[r, :7]))))
+        level, k = divmod(int(r), n_points)
+        n = int(row_points[k])
+        s = -rows.G[r, :7]
+        h = float(sampled.h[n]) + stale
+        h_l = float(sampled.level_h[level, n])
+        x = 2.0 * h - h_l
+        along = float(s @ qd_prev)
+        share = config.braking_share * float(np.abs(s) @ qdd_max)
+        brake = max(-along, 0.0) ** 2 / (2.0 * share) if share > 0 else 0.0
+        rhs = float(rows.h[r])
+        alpha = config.alpha_per_s
+        drift = rhs - alpha * (x - scalars.margin - brake) + scalars.stale_rate_per_s
+        out.append(
+            {
+                "level": level,
+                "group": names[link[n]],
+                "sample": n,
+                "point": [float(v) for v in sampled.points[n]],
+                "h": h,
+                "h_level": h_l,
+                "x": x,
+                "along": along,
+                "brake": brake,
+                "margin": float(scalars.margin),
+                "stale_rate": float(scalars.stale_rate_per_s),
+                "rhs": rhs,
+                "drift": drift,
+                "s_norm": float(np.linalg.norm(s)),
+            }
+        )
     return out
 
 

@@ -13,6 +13,7 @@ import pytest
 import vlpsa_arm as va
 from env import build_env, load_init_states, reset_to
 from scipy.spatial import ConvexHull
+from scripted import ScriptedPlanner
 from tasks import scenario
 from vlpsa_panda import (
     GridSpec,
@@ -22,6 +23,7 @@ from vlpsa_panda import (
     panda_urdf,
     quat_to_rotation,
     rotation_to_rpy,
+    support_roots,
 )
 
 
@@ -122,10 +124,35 @@ def test_panda_samples_lie_on_the_panda_collision_hulls_and_tcp_is_the_grip_site
     assert np.allclose(va.decode(reply["tcp_rot"]), d.site_xmat[site].reshape(3, 3), atol=1e-5)
 
 
+def test_occupancy_clears_a_targets_support_near_it_and_nothing_else() -> None:
+    """A 2.7 cm tall target resting on the floor next to an obstacle: the floor's cells within
+    TARGET_CLEARANCE_M of the target's box are left out, the obstacle's and the farther floor's stay."""
+    xml = """<mujoco><worldbody>
+      <body name="floor"><geom type="plane" size="1 1 0.1"/></body>
+      <body name="target" pos="0 0 0.0134"><freejoint/><geom type="box" size="0.04 0.023 0.0135"/></body>
+      <body name="obstacle_box" pos="0.08 0 0.05"><geom type="box" size="0.02 0.02 0.05"/></body>
+    </worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    target, floor, obstacle = (model.body(n).id for n in ("target", "floor", "obstacle_box"))
+    assert support_roots(model, data, target, 0.0) == {floor}
+    grid = GridSpec.from_box(np.array([-0.3, -0.3, -0.05]), np.array([0.3, 0.3, 0.15]), 0.01)
+    c = va.TARGET_CLEARANCE_M
+    lo, hi = np.array([-0.04, -0.023, 0.0]) - c, np.array([0.04, 0.023, 0.027]) + c
+    occ = occupancy(model, data, grid, {target}, [(lo, hi, {floor})])
+    centres = grid.centres(np.zeros(3, int), np.array(grid.shape))
+    near = np.all((centres >= lo) & (centres <= hi), axis=-1)
+    only_obstacle = occupancy(model, data, grid, {target, floor})
+    assert only_obstacle.sum() > 0 and np.array_equal(occ & near, only_obstacle & near)  # obstacle whole
+    floor_cells = occupancy(model, data, grid, {target, obstacle})
+    assert np.array_equal(occ & ~near, (floor_cells | only_obstacle) & ~near)  # the rest of the floor
+    assert (floor_cells & near).sum() > 100 and not (occ & near & ~only_obstacle).any()
+
+
 def _set_field(env, client, panda) -> None:
-    sim = env.env.sim
     grid, lo, size = va.scene_grid(env, panda.base_pose[:3, 3])
-    occ = occupancy(sim.model._model, sim.data._data, grid, va.excluded_roots(env))
+    occ = va.scene_occupancy(env, grid)
     reply = client.request(
         "field",
         occupancy=va.encode(occ),
@@ -190,6 +217,86 @@ def test_motion_straight_into_the_obstacle_is_stopped_with_h_nonnegative(scene) 
     travelled, left = np.linalg.norm(end - tcp), np.linalg.norm(goal - end)
     assert travelled > 0.03  # it moved towards the bottle ...
     assert left > 0.05  # ... and stopped well short of its axis (radius ~3.5 cm + the 2 cm buffer)
+
+
+def test_descent_to_the_floor_is_not_held_off_by_a_standing_margin(scene) -> None:
+    """Kinematic closed loop: a chunk asks the TCP straight down to the floor in 2 s.
+
+    The samples may close in on the floor's buffer down to the clearance margin. With the stale
+    margin rate of the filter's defaults (0.0625 m^2/s) in every row, every sample stopped at
+    h ~ rate / alpha = 0.0125 m^2 (the hand stalled 7 cm above a grasp); the field here is stamped at
+    every tick and never ages.
+    """
+    env, _, client, panda = scene
+    reset_to(env, load_init_states(scenario("object", 0, "I"))[0])
+    _set_field(env, client, panda)
+    m, d = env.env.sim.model._model, env.env.sim.data._data
+    q = d.qpos[panda.arm_qpos].copy()
+    site = m.site("gripper0_grip_site").id
+    tcp = d.site_xpos[site].copy()
+    chunk = {
+        "start": 0.0,
+        "dt": 2.0,
+        "actions": va.encode(np.array([[0.0, 0.0, -tcp[2], 0.0, 0.0, 0.0, 0.0]])),
+        "ref_pos": va.encode(tcp),
+        "ref_quat": va.encode(va.tcp_quat_wxyz(d.site_xmat[site].reshape(3, 3))),
+    }
+    client.request("reset")
+    hs, dt = [], 0.01
+    for k in range(240):  # the chunk ends at 2 s, the filter holds its end 0.5 s longer
+        reply = client.request(
+            "tick",
+            t=k * dt,
+            q=va.encode(q),
+            qd=va.encode(np.zeros(7)),
+            width=0.08,
+            chunk=chunk if k == 0 else None,
+        )
+        assert reply["status"] == "ok", reply["detail"]
+        hs.append(reply["min_h"])
+        q = q + va.decode(reply["qd"]) * dt
+    end = va.decode(client.request("samples", q=va.encode(q))["tcp_pos"])
+    print(f"min h {min(hs):.5f} last {hs[-1]:.5f}, TCP z {tcp[2]:.3f} -> {end[2]:.3f}")
+    assert min(hs) >= 0.0 and hs[-1] < 0.002  # settled within ~1 cm of the buffer (was >= 0.0125)
+    assert end[2] < tcp[2] - 0.1
+
+
+def test_fingers_at_a_flat_objects_grasp_pose_are_clear() -> None:
+    """Object task 1 (chocolate pudding, 2.7 cm tall, on the floor): with the TCP at the planner's grasp
+    point (the settled orientation, which the planner keeps), every finger and hand sample has h above
+    the rows' clearance margin. Without clearing the target's support its finger tips, 5 mm above
+    the floor, lay in the floor's buffer (h <= 0) and the descent stalled."""
+    scn = scenario("object", 1, "I")
+    env = build_env(scn)
+    client = va.FilterClient()
+    try:
+        settled = reset_to(env, load_init_states(scn)[0])
+        sim = env.env.sim
+        m, d = sim.model._model, sim.data._data
+        panda = panda_urdf(m, d, va.CACHE / "test_panda_flat")
+        client.request(
+            "setup",
+            urdf=str(panda.urdf_path),
+            base_pose=va.encode(panda.base_pose),
+            epsilon_m=va.EPSILON_M,
+            cache_dir=str(va.CACHE / "samples"),
+        )
+        _set_field(env, client, panda)
+        planner = ScriptedPlanner()
+        planner.reset(env, settled.obs)
+        planner.act(env, settled.obs)
+        grasp, box = planner._grasp(env)
+        assert box.hi[2] - box.lo[2] < 0.03
+        reply = client.request("samples", q=va.encode(d.qpos[panda.arm_qpos].copy()), width=0.08)
+        points, index, groups = (va.decode(reply["points"]), va.decode(reply["index"]), reply["groups"])
+        points = points + (grasp - va.decode(reply["tcp_pos"]))
+        keep = np.isin(index, [groups.index(g) for g in ("fr3_leftfinger", "fr3_rightfinger", "fr3_hand")])
+        assert points[keep][:, 2].min() < box.lo[2] + 0.01  # finger tips within 1 cm of the floor
+        h = va.decode(client.request("query", points=va.encode(points[keep]))["h"])
+        assert h.min() > 5e-4
+    finally:
+        client.close()
+        env.close()
 
 
 def _box_below_fingers() -> tuple[np.ndarray, np.ndarray]:
