@@ -142,3 +142,31 @@ def test_depth_preparation_on_the_device_matches_the_host(device: str, jump_m: f
     np.testing.assert_array_equal(clearing.numpy(), want_clearing)
     np.testing.assert_array_equal(bounds.numpy()[0], want_tiles.low)
     np.testing.assert_array_equal(bounds.numpy()[1], want_tiles.high)
+
+
+def test_a_fixed_lidar_s_footprint_table_gives_the_grid_the_per_cell_test_gives(
+    arm_frames: dict[str, Any],
+) -> None:
+    frames, samples, grid = arm_frames["frames"], arm_frames["samples"], arm_frames["grid"]
+    lidar = next(f for f in frames if isinstance(f, LidarFrame))
+    exclusion = Exclusion(samples_world=samples, radius_m=0.04, range_semi_axis_m=0.07)
+    config = dataclasses.replace(grid, backend="warp", device="cpu")
+    tabled = WarpBackend(config, fixed_sensors=True)
+    direct = OccupancyMap(config, backend=WarpBackend(config, fixed_sensors=False))
+    table_map = OccupancyMap(config, backend=tabled)
+    wall = dataclasses.replace(_wall_sweep(0.905), sensor="wall")
+    assert lidar.sensor != wall.sensor
+    # the sim's LiDAR three times (the table is built the second time), the wall's sensor twice
+    for frame in (lidar, lidar, wall, lidar, wall):
+        want, got = direct.integrate_lidar(frame, exclusion), table_map.integrate_lidar(frame, exclusion)
+        assert got == want
+    assert tabled._fixed is not None and tabled._fixed.built == 2  # "lidar" of the sim, then the wall's
+    np.testing.assert_array_equal(table_map.log_odds, direct.log_odds)
+    # a LiDAR that moves every frame never builds one
+    moving = WarpBackend(config, fixed_sensors=True)
+    moved = OccupancyMap(config, backend=moving)
+    for k in range(3):
+        pose = lidar.world_T_sensor.copy()
+        pose[0, 3] += 0.01 * k
+        moved.integrate_lidar(dataclasses.replace(lidar, sensor="moving", world_T_sensor=pose), exclusion)
+    assert moving._fixed.built == 0

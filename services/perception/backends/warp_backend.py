@@ -29,10 +29,12 @@ from services.perception.backends.block_culling import (
     square_minima,
     update_clearing,
 )
+from services.perception.backends.fixed_sensors import FixedSensors
 from services.perception.backends.shared_work import Phase, even_chunks, run_phases
 from services.perception.config import OccupancyConfig
 from services.perception.kernels.culling import BLOCK_SKIP, CullFrame, TileTables, classify_blocks
 from services.perception.kernels.depth_image import prepare_depth, tile_bounds
+from services.perception.kernels.footprints import Footprints
 from services.perception.kernels.grid import BLOCK_CELLS, BLOCK_EDGE, N_STATS, DeviceGrid
 from services.perception.kernels.projection import Lidar, Pinhole, Rigid, SeeThrough
 from services.perception.kernels.self_filter import exclude_returns, mark_silhouette_rim
@@ -138,6 +140,7 @@ class WarpBackend(GridBackend):
         cpu_threads: int = 2,
         threads_per_sample: int | None = None,
         device_images: bool | None = None,
+        fixed_sensors: bool | None = None,
     ) -> None:
         """culling: None culls on the CPU only (on a GPU the whole-grid update is not host-bound).
 
@@ -145,6 +148,12 @@ class WarpBackend(GridBackend):
         32 on a GPU. device_images: a depth image's flying pixels, clearing image and tile bounds
         computed on the device (kernels/depth_image.py) rather than on the host; None: on a GPU
         without culling (the culled update plans on the host, which needs them there).
+
+        fixed_sensors: the culled update reads each cell's footprint in a LiDAR that has not moved
+        from a table built once (backends/fixed_sensors.py; 16 bytes a cell a LiDAR) rather than
+        computing it (its angles: on this CPU 14 ms of CPU an update instead of 21); None: with
+        culling on the CPU. Cameras compute theirs (their test is cheaper than reading a table).
+        The grid is the same either way.
         """
         super().__init__(config)
         wp.config.quiet = True  # no banner, no per-module load lines
@@ -164,6 +173,9 @@ class WarpBackend(GridBackend):
         # Warp runs a CPU launch's threads one after another: fewer, longer threads cost less there.
         self._cells_per_thread = BLOCK_CELLS if self.device.is_cpu else 1
         self._grid = _device_grid(config, self.device)
+        if fixed_sensors is None:
+            fixed_sensors = self.culling and self.device.is_cpu
+        self._fixed = FixedSensors(self._grid, self.device) if fixed_sensors and self.culling else None
         threads = cpu_threads if self.device.is_cpu and self.culling else 1
         self._pool = ThreadPoolExecutor(max_workers=1) if threads > 1 else None
         self._side_grid = _sharing(self._grid) if self._pool is not None else None
@@ -339,8 +351,9 @@ class WarpBackend(GridBackend):
                 raise
             if len(origins):
                 table = self._host_array(squares, wp.float32)
+                tested = self._fixed_footprints(frame, world_T_sensor, sensor, to_sensor, squares.shape[1:])
                 chunks = _chunks(modes, UPDATE_CHUNKS if side_grid is not None else 1)
-                listed = ((origins[a:b], modes[a:b], table, sensor, to_sensor, self._test) for a, b in chunks)
+                listed = ((origins[a:b], modes[a:b], table, tested, to_sensor, self._test) for a, b in chunks)
                 update.fill(partial(self._update, *inputs) for inputs in listed)
             else:
                 update.fill([])
@@ -397,6 +410,26 @@ class WarpBackend(GridBackend):
             (exclude_returns, (min(step, n - a), parts), samples[a : min(a + step, n)], *args)
             for a in range(0, n, step)
         ]
+
+    def _fixed_footprints(
+        self,
+        frame: DepthFrame | LidarFrame,
+        world_T_sensor: np.ndarray,
+        sensor: Pinhole | Lidar,
+        to_sensor: Rigid,
+        table_shape: tuple[int, ...],
+    ) -> Pinhole | Lidar | Footprints:
+        """What the culled update tests cells with: a LiDAR's footprint table when it has one (it has
+        not moved), else the sensor itself."""
+        if self._fixed is None or isinstance(frame, DepthFrame):
+            return sensor  # a camera's cell test costs less than reading its table (16 bytes a cell)
+        layout = frame.layout
+        model = np.array([*layout.shape, layout.min_elevation_rad, layout.max_elevation_rad])
+        rows, columns = table_shape
+        found = self._fixed.footprints(
+            frame.sensor, world_T_sensor, model, sensor, to_sensor, self._test, (rows, columns)
+        )
+        return sensor if found is None else found
 
     def _plan(self, frame: DepthFrame | LidarFrame, tiles: TileBounds | None) -> tuple[np.ndarray, ...]:
         """(origins, modes, square-minimum table) of the culled update of the frame."""
@@ -469,7 +502,7 @@ class WarpBackend(GridBackend):
         origins: np.ndarray,
         modes: np.ndarray,
         table: wp.array,
-        sensor: Pinhole | Lidar,
+        sensor: Pinhole | Lidar | Footprints,
         to_sensor: Rigid,
         test: SeeThrough,
         grid: DeviceGrid,

@@ -18,6 +18,7 @@ from typing import Any
 
 import warp as wp
 
+from services.perception.kernels.footprints import Footprints, sees_through_cached
 from services.perception.kernels.grid import (
     BLOCK_ALL,
     BLOCK_CELLS,
@@ -133,6 +134,44 @@ def update_cells(
         count(grid, STAT_CLEARED)
 
 
+@wp.func
+def cell_free(
+    index: int,
+    centre: wp.vec3,
+    table: wp.array3d(dtype=wp.float32),
+    sensor: Pinhole,
+    to_sensor: Rigid,
+    test: SeeThrough,
+) -> bool:
+    """`update_blocks`' test of the cell `index` centred at `centre` (world): the see-through test."""
+    return sees_through_table(apply_rigid(to_sensor, centre), table, sensor, test)
+
+
+@wp.func
+def cell_free(  # noqa: F811 (an overload)
+    index: int,
+    centre: wp.vec3,
+    table: wp.array3d(dtype=wp.float32),
+    sensor: Lidar,
+    to_sensor: Rigid,
+    test: SeeThrough,
+) -> bool:
+    return sees_through_table(apply_rigid(to_sensor, centre), table, sensor, test)
+
+
+@wp.func
+def cell_free(  # noqa: F811 (an overload)
+    index: int,
+    centre: wp.vec3,
+    table: wp.array3d(dtype=wp.float32),
+    sensor: Footprints,
+    to_sensor: Rigid,
+    test: SeeThrough,
+) -> bool:
+    """A sensor that has not moved: the cell's footprint read from the table built for its pose."""
+    return sees_through_cached(index, table, sensor)
+
+
 @wp.kernel
 def update_blocks(
     origins: wp.array(dtype=wp.vec3i),
@@ -145,6 +184,9 @@ def update_blocks(
     grid: DeviceGrid,
 ):
     """Miss increment on the unflagged cells of the listed blocks that the sensor sees through.
+
+    sensor: Pinhole, Lidar, or the `Footprints` of a sensor that has not moved since they were built
+    (kernels/footprints.py: the same test, its geometry read rather than computed).
 
     Launch dim = M * BLOCK_CELLS / cells_per_thread (a divisor of BLOCK_CELLS). origins: (M,)
     first cell (i, j, k) of each block of BLOCK_EDGE^3 cells, read. modes: (M,) BLOCK_ALL
@@ -167,8 +209,7 @@ def update_blocks(
             if grid.hit[index] == 0:
                 free = every
                 if not free:
-                    p = apply_rigid(to_sensor, centre_of(grid, i, j, k))
-                    free = sees_through_table(p, table, sensor, test)
+                    free = cell_free(index, centre_of(grid, i, j, k), table, sensor, to_sensor, test)
                 if free:
                     add_clamped(grid, index, grid.miss_delta)
                     cleared = cleared + 1
@@ -201,3 +242,4 @@ for _sensor in (Pinhole, Lidar):
     wp.overload(mark_hits, {"sensor": _sensor})
     wp.overload(update_cells, {"sensor": _sensor})
     wp.overload(update_blocks, {"sensor": _sensor})
+wp.overload(update_blocks, {"sensor": Footprints})
