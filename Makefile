@@ -1,6 +1,7 @@
 # VLPSA: `make demo` runs one recorded episode of the full stack in simulation,
-# `make test` runs the whole suite. Both create .venv (Python 3.12) when it is
-# missing and install the pinned dependencies of requirements.lock.
+# `make test` runs the whole suite (`make test-core`: without the SafeLIBERO harness's). Both
+# create .venv (Python 3.12) when it is missing and install the pinned dependencies of
+# requirements.lock.
 
 SHELL := /bin/bash
 VENV := .venv
@@ -14,7 +15,7 @@ PROTOS := $(wildcard proto/vlpsa/v1/*.proto)
 INSTALLED := $(VENV)/.installed
 GENERATED := vlpsa/v1/__init__.py
 
-.PHONY: setup demo test lint clean system-deps mcap-info
+.PHONY: setup demo test test-core test-safelibero safelibero-setup lint clean system-deps mcap-info
 
 setup: $(INSTALLED) $(GENERATED)
 
@@ -48,8 +49,26 @@ demo: setup
 lint: setup
 	$(VENV)/bin/ruff check .
 
-test: setup lint
+# The whole suite: the project's tests, then the SafeLIBERO harness's in its own environment
+# (benchmarks/safelibero/.venv, built by its setup.sh; its CI smoke run is tests/test_ci_smoke.py).
+test: test-core test-safelibero
+
+test-core: setup lint
 	$(PY) -m pytest $(PYTEST_ARGS)
+
+SAFELIBERO := benchmarks/safelibero
+SAFELIBERO_INSTALLED := $(SAFELIBERO)/.venv/.installed
+
+safelibero-setup: $(SAFELIBERO_INSTALLED)
+
+$(SAFELIBERO_INSTALLED): $(SAFELIBERO)/setup.sh $(SAFELIBERO)/requirements.txt $(SAFELIBERO)/requirements.lock
+	@test -n "$(PYTHON312)" || { echo "Python 3.12 not found: install it or pass PYTHON312=/path/to/python3.12"; exit 1; }
+	PYTHON=$(PYTHON312) $(SAFELIBERO)/setup.sh
+	@touch $@
+
+# The vlpsa arms' filter runs under the main .venv (benchmarks/safelibero/vlpsa_server.py).
+test-safelibero: setup safelibero-setup
+	cd $(SAFELIBERO) && .venv/bin/python -m pytest $(SAFELIBERO_PYTEST_ARGS)
 
 clean:
 	rm -rf $(VENV) vlpsa/v1 .pytest_cache .ruff_cache
