@@ -164,6 +164,25 @@ def _set_field(env, client, panda) -> None:
     assert reply["converged"]
 
 
+def _kinematic_loop(client, q: np.ndarray, chunk: dict, ticks: int) -> tuple[list[float], np.ndarray]:
+    """Filter ticks at 100 Hz from rest with perfect velocity tracking: (min h per tick, final q)."""
+    client.request("reset")
+    hs, dt = [], 0.01
+    for k in range(ticks):
+        reply = client.request(
+            "tick",
+            t=k * dt,
+            q=va.encode(q),
+            qd=va.encode(np.zeros(7)),
+            width=0.08,
+            chunk=chunk if k == 0 else None,
+        )
+        assert reply["status"] == "ok", reply["detail"]
+        hs.append(reply["min_h"])
+        q = q + va.decode(reply["qd"]) * dt
+    return hs, q
+
+
 def test_field_is_zero_on_the_obstacle_and_positive_away_and_on_targets(scene) -> None:
     env, settled, client, panda = scene
     _set_field(env, client, panda)
@@ -198,20 +217,8 @@ def test_motion_straight_into_the_obstacle_is_stopped_with_h_nonnegative(scene) 
         "ref_pos": va.encode(tcp),
         "ref_quat": va.encode(va.tcp_quat_wxyz(d.site_xmat[site].reshape(3, 3))),
     }
-    client.request("reset")
-    min_h, n, dt = math.inf, 250, 0.01
-    for k in range(n):
-        reply = client.request(
-            "tick",
-            t=k * dt,
-            q=va.encode(q),
-            qd=va.encode(np.zeros(7)),
-            width=0.08,
-            chunk=chunk if k == 0 else None,
-        )
-        assert reply["status"] == "ok", reply["detail"]
-        min_h = min(min_h, reply["min_h"])
-        q = q + va.decode(reply["qd"]) * dt
+    hs, q = _kinematic_loop(client, q, chunk, 250)
+    min_h = min(hs)
     end = va.decode(client.request("samples", q=va.encode(q))["tcp_pos"])
     assert min_h >= 0.0
     travelled, left = np.linalg.norm(end - tcp), np.linalg.norm(goal - end)
@@ -241,20 +248,7 @@ def test_descent_to_the_floor_is_not_held_off_by_a_standing_margin(scene) -> Non
         "ref_pos": va.encode(tcp),
         "ref_quat": va.encode(va.tcp_quat_wxyz(d.site_xmat[site].reshape(3, 3))),
     }
-    client.request("reset")
-    hs, dt = [], 0.01
-    for k in range(240):  # the chunk ends at 2 s, the filter holds its end 0.5 s longer
-        reply = client.request(
-            "tick",
-            t=k * dt,
-            q=va.encode(q),
-            qd=va.encode(np.zeros(7)),
-            width=0.08,
-            chunk=chunk if k == 0 else None,
-        )
-        assert reply["status"] == "ok", reply["detail"]
-        hs.append(reply["min_h"])
-        q = q + va.decode(reply["qd"]) * dt
+    hs, q = _kinematic_loop(client, q, chunk, 240)  # the chunk ends at 2 s, its end held 0.4 s
     end = va.decode(client.request("samples", q=va.encode(q))["tcp_pos"])
     print(f"min h {min(hs):.5f} last {hs[-1]:.5f}, TCP z {tcp[2]:.3f} -> {end[2]:.3f}")
     assert min(hs) >= 0.0 and hs[-1] < 0.002  # settled within ~1 cm of the buffer (was >= 0.0125)
