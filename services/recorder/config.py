@@ -9,6 +9,7 @@ from services.recorder.foxglove_server import FoxgloveServerConfig
 from vlpsa.errors import ConfigError
 
 MCAP_COMPRESSIONS: tuple[str, ...] = ("zstd", "lz4", "none")
+RERUN_PROCESSES: tuple[str, ...] = ("child", "inline")
 
 
 def _check_rate(owner: str, name: str, rate_hz: float | None) -> None:
@@ -71,6 +72,17 @@ class RerunConfig:
     `flush_tick_s`: the Rerun SDK's batching period when only the file is
     written (fewer, larger chunks: the SDK's memory grows with the chunks it
     has written to a file); None, or a live viewer, keeps Rerun's default.
+
+    `process`: "child" (default) logs in a child process started with the "spawn"
+    method (services.recorder.rerun_process); "inline" in the recorder's process.
+    The SDK's memory grows with the chunks it writes and is given back only when its
+    process ends: a child whose RSS exceeds `child_rotate_mb` (None: never) hands
+    over to a new one, which writes the next part of the file (episode-part2.rrd,
+    ...; one recording id). A child gets at most `child_queue_mb` of calls in
+    flight (more are dropped, counted as `rerun/dropped`); one that dies is
+    replaced on the next part up to `child_restarts` times (then the recorder goes
+    on without Rerun); on close the recorder waits up to `close_timeout_s` for the
+    children to finish their files.
     """
 
     enabled: bool = True
@@ -86,8 +98,24 @@ class RerunConfig:
     spawn_viewer: bool = False  # start a Rerun viewer and stream to it live (needs a display)
     connect_url: str | None = None  # stream live to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy
     flush_tick_s: float | None = 2.0
+    process: str = "child"  # one of RERUN_PROCESSES
+    child_queue_mb: float = 64.0
+    child_rotate_mb: float | None = 1024.0
+    child_restarts: int = 3
+    close_timeout_s: float = 60.0
 
     def __post_init__(self) -> None:
+        if self.process not in RERUN_PROCESSES:
+            raise ConfigError(f"RerunConfig.process: expected one of {RERUN_PROCESSES}, got {self.process!r}")
+        if not (math.isfinite(self.child_queue_mb) and self.child_queue_mb > 0.0):
+            raise ConfigError(f"RerunConfig.child_queue_mb: must be > 0, got {self.child_queue_mb!r}")
+        rotate = self.child_rotate_mb
+        if rotate is not None and not (math.isfinite(rotate) and rotate > 0.0):
+            raise ConfigError(f"RerunConfig.child_rotate_mb: must be > 0 or None, got {rotate!r}")
+        if self.child_restarts < 0:
+            raise ConfigError(f"RerunConfig.child_restarts: must be >= 0, got {self.child_restarts!r}")
+        if not (math.isfinite(self.close_timeout_s) and self.close_timeout_s > 0.0):
+            raise ConfigError(f"RerunConfig.close_timeout_s: must be > 0, got {self.close_timeout_s!r}")
         for name in ("robot_rate_hz", "scene_rate_hz", "action_chunk_rate_hz", "executed_rate_hz"):
             _check_rate("RerunConfig", name, getattr(self, name))
         tick = self.flush_tick_s

@@ -29,7 +29,7 @@ from services.recorder.foxglove_views import foxglove_views
 from services.recorder.inbox import Inbox
 from services.recorder.mcap_writer import McapRecorder
 from services.recorder.rerun_logger import RerunLogger
-from vlpsa import fr3
+from services.recorder.rerun_process import RerunProcess, open_rerun
 from vlpsa.errors import DecodeError
 from vlpsa.runtime import topics
 from vlpsa.runtime.bus import Bus, Delivery
@@ -94,13 +94,9 @@ class RecorderService:
         self.mcap: McapRecorder | None = None
         self._open_next()
         bus.queryable(control_key(stack.robot), self._on_control)
-        self.rerun = RerunLogger(
-            self.out / "episode.rrd",
-            self.cfg.rerun,
-            urdf_path=fr3.urdf_path(),
-            views=self.cfg.rerun.views,
-            spawn=self.cfg.rerun.spawn_viewer,
-            connect_url=self.cfg.rerun.connect_url,
+        # In a child process by default (config.RerunConfig.process): see services.recorder.rerun_process.
+        self.rerun: RerunLogger | RerunProcess = open_rerun(
+            self.out / "episode.rrd", self.cfg.rerun, self.node.counters
         )
         self.foxglove = FoxgloveServer(self.cfg.foxglove) if self.cfg.foxglove.enabled else None
         barrier = stack.filter.core.barrier
@@ -271,6 +267,8 @@ class RecorderService:
         while not self.node.stopped:
             self._next(0.05)
             self.node.pump(0.0)
+            if isinstance(self.rerun, RerunProcess):
+                self.rerun.poll()  # the child's counters; a dead or grown child is replaced
         deadline = time.monotonic() + FLUSH_TIMEOUT_S
         while self.final is not None and not self._complete() and time.monotonic() < deadline:
             self._next(0.05)

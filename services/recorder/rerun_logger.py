@@ -210,10 +210,12 @@ class RerunLogger:
         views: RerunViews | None = None,
         spawn: bool = False,
         connect_url: str | None = None,
+        recording_id: str | None = None,
     ) -> None:
         """`spawn`: start a Rerun viewer and stream to it live; `connect_url`: stream live to the
         viewer (or server) at that URL, e.g. "rerun+http://127.0.0.1:9876/proxy". The `.rrd` file
-        is written in either case."""
+        is written in either case. `recording_id`: Rerun's (None: a new one); files of one id open
+        in the viewer as one recording."""
         self.path = Path(path_rrd)
         self.config = config
         self.views = views or RerunViews()
@@ -222,7 +224,9 @@ class RerunLogger:
             batching["batcher_config"] = rr.ChunkBatcherConfig(
                 flush_tick=timedelta(seconds=config.flush_tick_s)
             )
-        self._rec = rr.RecordingStream(config.application_id, default_enabled=config.enabled, **batching)
+        self._rec = rr.RecordingStream(
+            config.application_id, recording_id=recording_id, default_enabled=config.enabled, **batching
+        )
         self._gates = {
             name: _RateGate(getattr(config, f"{name}_rate_hz"))
             for name in ("robot", "scene", "action_chunk", "executed")
@@ -608,6 +612,11 @@ class RerunLogger:
         else:
             return False
         return True
+
+    def flush(self) -> None:
+        """Write what the SDK has batched so far to the .rrd file (and a live viewer)."""
+        if self.config.enabled:
+            self._rec.flush()
 
     def close(self) -> None:
         """Flush everything to the .rrd file and end the recording; idempotent."""

@@ -233,10 +233,11 @@ def build_recorder(workdir: Path) -> ServiceUnderTest:
     def step() -> None:
         while svc._next(0.0):
             pass
+        svc.rerun.sync()  # the Rerun child's counters (view_errors) into the node's
         _drain(svc.node)()
 
     def quiesce() -> None:
-        svc.rerun._rec.flush()  # Rerun's batcher thread allocates without the GIL while it works
+        svc.rerun.flush()  # Rerun's batcher thread allocates without the GIL while it works
 
     def close() -> None:
         if svc.mcap is not None:
