@@ -6,7 +6,8 @@ runs it, at the nominal rates of a robot cell: 1 kHz joint state and command,
 per safety-critical key, the messages lost (publisher sequence gaps) and late
 (more than twice the nominal period after the previous); the filter's own
 counters give its deadline misses (ticks computing for more than 1 ms); /proc
-gives each service's CPU share and memory growth. Each episode that ends is
+gives each service's CPU share and memory growth (with its child processes, e.g. the
+recorder's Rerun child). Each episode that ends is
 followed by the next (the sim's episode start query), so the stack never idles.
 """
 
@@ -42,6 +43,34 @@ RATES = (
     "poisson.rate_hz=40",
     "policy.rate_hz=10",
 )
+
+
+def _process_tree(pid: int) -> list[int]:
+    """pid and every process below it (the recorder's Rerun child, ...), from /proc's children lists."""
+    found, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        found.append(p)
+        for listing in Path(f"/proc/{p}/task").glob("*/children"):
+            try:
+                todo += [int(c) for c in listing.read_text().split()]
+            except (OSError, ValueError):
+                continue
+    return found
+
+
+def _tree_usage(pid: int) -> tuple[int, int] | None:
+    """(RSS KiB, CPU ticks) of a service with its child processes; None once the service is gone."""
+    rss = ticks = 0
+    for n, p in enumerate(_process_tree(pid)):
+        try:
+            status, stat = Path(f"/proc/{p}/status").read_text(), Path(f"/proc/{p}/stat").read_text()
+        except OSError:
+            if n == 0:
+                return None
+            continue  # a child that ended between the listing and the read
+        rss, ticks = rss + proc_rss_kib(status), ticks + proc_cpu_ticks(stat)
+    return rss, ticks
 
 
 def _free_port() -> int:
@@ -128,14 +157,12 @@ def run_soak(minutes: float, config: str | None, extra: list[str], sample_s: flo
             if now >= next_sample:
                 for child in launcher.children:
                     s = samples.setdefault(child.service, {"t": [], "rss": [], "cpu": []})
-                    try:
-                        status = Path(f"/proc/{child.process.pid}/status").read_text()
-                        stat = Path(f"/proc/{child.process.pid}/stat").read_text()
-                    except OSError:
+                    measured = _tree_usage(child.process.pid)
+                    if measured is None:
                         continue
                     s["t"].append(now)
-                    s["rss"].append(proc_rss_kib(status))
-                    s["cpu"].append(proc_cpu_ticks(stat))
+                    s["rss"].append(measured[0])
+                    s["cpu"].append(measured[1])
                 next_sample += sample_s
             if ended:
                 ended.clear()
