@@ -35,7 +35,7 @@ NEVER = wp.constant(-1)
 """`Footprints.first`: the cell is never seen through (behind the sensor, outside the image, ...)."""
 NO_FIRST = wp.constant(-2)
 """`Footprints.first`: no single pixel or beam is read before the footprint (a LiDAR cell far out)."""
-vec4s = wp.types.vector(length=4, dtype=wp.int16)
+vec4s = wp.vec4s  # Warp's built-in int16 vector
 
 
 @wp.struct
