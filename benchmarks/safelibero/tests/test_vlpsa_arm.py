@@ -27,6 +27,17 @@ from vlpsa_panda import (
 )
 
 
+def _setup(client, panda) -> None:
+    """The filter server set up for this Panda's URDF at the harness's epsilon."""
+    client.request(
+        "setup",
+        urdf=str(panda.urdf_path),
+        base_pose=va.encode(panda.base_pose),
+        epsilon_m=va.EPSILON_M,
+        cache_dir=str(va.CACHE / "samples"),
+    )
+
+
 @pytest.fixture(scope="module")
 def scene():
     scn = scenario("object", 0, "I")
@@ -35,13 +46,7 @@ def scene():
     client = va.FilterClient()
     sim = env.env.sim
     panda = panda_urdf(sim.model._model, sim.data._data, va.CACHE / "test_panda")
-    client.request(
-        "setup",
-        urdf=str(panda.urdf_path),
-        base_pose=va.encode(panda.base_pose),
-        epsilon_m=va.EPSILON_M,
-        cache_dir=str(va.CACHE / "samples"),
-    )
+    _setup(client, panda)
     yield env, settled, client, panda
     client.close()
     env.close()
@@ -268,13 +273,7 @@ def test_fingers_at_a_flat_objects_grasp_pose_are_clear() -> None:
         sim = env.env.sim
         m, d = sim.model._model, sim.data._data
         panda = panda_urdf(m, d, va.CACHE / "test_panda_flat")
-        client.request(
-            "setup",
-            urdf=str(panda.urdf_path),
-            base_pose=va.encode(panda.base_pose),
-            epsilon_m=va.EPSILON_M,
-            cache_dir=str(va.CACHE / "samples"),
-        )
+        _setup(client, panda)
         _set_field(env, client, panda)
         planner = ScriptedPlanner()
         planner.reset(env, settled.obs)
