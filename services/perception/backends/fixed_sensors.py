@@ -1,7 +1,7 @@
-"""The per-cell footprints of sensors that do not move (kernels/footprints.py), one table a sensor.
+"""The per-cell footprints of LiDARs that do not move (kernels/footprints.py), one table a sensor.
 
-A sensor's table is built the second time it reports the same pose, intrinsics and table shape
-(a wrist camera, which moves every frame, never pays for one) and kept while they stay the same;
+A LiDAR's table is built the second time it reports the same pose, layout and table shape (one
+that moves every frame never pays for one) and kept while they stay the same;
 the culled update then reads it in place of the per-cell geometry. 16 bytes a cell of the grid.
 """
 
@@ -14,7 +14,7 @@ import warp as wp
 
 from services.perception.kernels.footprints import Footprints, build_footprints, vec4s
 from services.perception.kernels.grid import DeviceGrid
-from services.perception.kernels.projection import Lidar, Pinhole, Rigid, SeeThrough
+from services.perception.kernels.projection import Lidar, Rigid, SeeThrough
 
 
 @dataclass
@@ -24,7 +24,7 @@ class _Seen:
 
 
 class FixedSensors:
-    """Footprint tables of the sensors that have not moved, by sensor name."""
+    """Footprint tables of the LiDARs that have not moved, by sensor name."""
 
     def __init__(self, grid: DeviceGrid, device: wp.Device) -> None:
         self._grid, self._device = grid, device
@@ -37,14 +37,14 @@ class FixedSensors:
         name: str,
         world_T_sensor: np.ndarray,
         model: np.ndarray,
-        sensor: Pinhole | Lidar,
+        sensor: Lidar,
         to_sensor: Rigid,
         test: SeeThrough,
         table_shape: tuple[int, int],
     ) -> Footprints | None:
         """The table of sensor `name` at this pose, or None the first time it is seen there.
 
-        model: what else fixes the footprints (a camera's K, a LiDAR's layout), as an array.
+        model: what else fixes the footprints (the LiDAR's layout), as an array.
         """
         key = b"".join(
             np.ascontiguousarray(a, dtype=np.float64).tobytes()
@@ -60,7 +60,7 @@ class FixedSensors:
         return seen.footprints
 
     def _build(
-        self, sensor: Pinhole | Lidar, to_sensor: Rigid, test: SeeThrough, table_shape: tuple[int, int]
+        self, sensor: Lidar, to_sensor: Rigid, test: SeeThrough, table_shape: tuple[int, int]
     ) -> Footprints:
         n = self._grid.log_odds.size
         fp = Footprints()

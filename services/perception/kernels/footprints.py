@@ -1,38 +1,35 @@
-"""Per-cell footprints of a sensor that does not move: the geometry of the culled update's
+"""Per-cell footprints of a LiDAR that does not move: the geometry of the culled update's
 see-through test (`projection.sees_through_table`), computed once per sensor pose.
 
-For a fixed camera or LiDAR (a rig's, not a wrist camera) every cell's footprint in the image, the
-pixel or beam read first and the depth or range to beat are the same from frame to frame; only
-the image changes. `build_footprints` writes them for every cell of the grid; `update_blocks_cached`
-(kernels/update.py) then tests a cell by reading them and the frame's square-minimum table, with
-the same comparisons in the same order as `sees_through_table`, so it gives the same grid.
+For a fixed LiDAR (a rig's) every cell's beam span, the beam read first and the range to beat are
+the same from frame to frame; only the sweep changes. `build_footprints` writes them for every
+cell of the grid; `update_blocks` (kernels/update.py) given these `Footprints` as its sensor then
+tests a cell by reading them and the frame's square-minimum table, with the same comparisons in
+the same order as `sees_through_table`, so it gives the same grid. (A camera's cell test costs
+no more than reading such a table, so cameras have none.)
 
 A `Footprints` of a V-cell grid holds 16 bytes a cell (54 MB for 150^3).
 """
 
 from __future__ import annotations
 
-from typing import Any
-
 import warp as wp
 
 from services.perception.kernels.grid import DeviceGrid, cell_centre
 from services.perception.kernels.projection import (
     Lidar,
-    Pinhole,
     Rigid,
     SeeThrough,
     apply_rigid,
     azimuth,
     cone_footprint,
     elevation,
-    pixel_footprint,
     table_beyond,
     wrap_index,
 )
 
 NEVER = wp.constant(-1)
-"""`Footprints.first`: the cell is never seen through (behind the sensor, outside the image, ...)."""
+"""`Footprints.first`: the cell is never seen through (within the footprint radius, no beam span, ...)."""
 NO_FIRST = wp.constant(-2)
 """`Footprints.first`: no single pixel or beam is read before the footprint (a LiDAR cell far out)."""
 vec4s = wp.vec4s  # Warp's built-in int16 vector
@@ -62,31 +59,9 @@ def store(fp: Footprints, index: int, first: int, judged: bool, span: wp.vec4i, 
 
 @wp.func
 def cell_footprint(
-    p: wp.vec3, sensor: Pinhole, test: SeeThrough, rows: int, columns: int, fp: Footprints, index: int
-):
-    """A camera cell at optical-frame point p: `sees_through_table`'s geometry."""
-    z = p[2]
-    if z <= 1.0e-6:
-        store(fp, index, NEVER, False, wp.vec4i(0), 0.0)
-        return
-    inv_z = 1.0 / z
-    u = sensor.fx * p[0] * inv_z + sensor.cx
-    v = sensor.fy * p[1] * inv_z + sensor.cy
-    r = wp.floor(v + 0.5)
-    c = wp.floor(u + 0.5)
-    inside = r >= 0.0 and c >= 0.0 and r <= float(rows - 1) and c <= float(columns - 1)
-    if not inside:
-        store(fp, index, NEVER, False, wp.vec4i(0), 0.0)
-        return
-    judged, span, limit = pixel_footprint(u, v, z, inv_z, sensor, test, rows, columns)
-    store(fp, index, (int(r) << 16) | int(c), judged, span, limit)
-
-
-@wp.func
-def cell_footprint(  # noqa: F811 (an overload)
     p: wp.vec3, sensor: Lidar, test: SeeThrough, rows: int, columns: int, fp: Footprints, index: int
 ):
-    """A LiDAR cell at sensor-frame point p: `sees_through_table`'s geometry."""
+    """The LiDAR cell at sensor-frame point p: `sees_through_table`'s geometry."""
     rng = wp.length(p)
     if rng <= test.radius:
         store(fp, index, NEVER, False, wp.vec4i(0), 0.0)
@@ -104,9 +79,15 @@ def cell_footprint(  # noqa: F811 (an overload)
 
 @wp.kernel
 def build_footprints(
-    to_sensor: Rigid, sensor: Any, test: SeeThrough, grid: DeviceGrid, rows: int, columns: int, fp: Footprints
+    to_sensor: Rigid,
+    sensor: Lidar,
+    test: SeeThrough,
+    grid: DeviceGrid,
+    rows: int,
+    columns: int,
+    fp: Footprints,
 ):
-    """Write every cell's footprint in a table of rows x columns (the image, or a LiDAR's wrapped sweep).
+    """Write every cell's footprint in a table of rows x columns (the LiDAR's wrapped sweep).
 
     Launch dim = V. to_sensor: world -> sensor frame.
     """
@@ -126,7 +107,3 @@ def sees_through_cached(index: int, table: wp.array3d(dtype=wp.float32), fp: Foo
         return False
     s = fp.span[index]
     return table_beyond(table, int(s[0]), int(s[1]), int(s[2]), int(s[3]), limit)
-
-
-for _sensor in (Pinhole, Lidar):
-    wp.overload(build_footprints, {"sensor": _sensor})
